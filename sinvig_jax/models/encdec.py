@@ -33,7 +33,8 @@ import ml_collections
 from sinvig_jax.models.layers import DecoderLayer, EncoderLayer, drop_path_rates, layer_norm
 from sinvig_jax.models.resnet import ResNet, resnet_stride
 
-PAD_ID = 0  # as sinvig_jax.tokenizer.PAD_ID (kept local: models do not import the data stack)
+PAD_ID = 0  # as sinvig_jax.tokenizer.PAD_ID / BIN_OFFSET / NUM_BINS (kept local: models do not
+BIN_OFFSET, NUM_BINS = 4, 1000  # import the data stack)
 pos_init = nn.initializers.normal(stddev=0.02)
 
 
@@ -93,7 +94,11 @@ class Encoder(nn.Module):
         if tokens.shape[1] > c.max_enc_text_len:
             raise ValueError(f"encoder text length {tokens.shape[1]} > {c.max_enc_text_len}")
         param = lambda name, shape, init=pos_init: self.param(name, init, shape, param_dtype)
-        row, col = param("image_row_pos", (grid, d)), param("image_col_pos", (grid, d))
+        if c.get("image_pos", "learned") == "bins":
+            col_init, row_init = bin_position_inits(self.shared_embed.embedding, grid)
+            row, col = param("image_row_pos", (grid, d), row_init), param("image_col_pos", (grid, d), col_init)
+        else:
+            row, col = param("image_row_pos", (grid, d)), param("image_col_pos", (grid, d))
         text_pos = param("text_pos", (c.max_enc_text_len, d))
         type_embed = param("type_embed", (2, d))  # 0 = text, 1 = image
 
@@ -111,6 +116,32 @@ class Encoder(nn.Module):
         run = _layer_stack(EncoderLayer, c, c.enc_layers, 1, 2, deterministic=not train)
         x = run(x, mask[:, None, None, :])
         return layer_norm("final_ln", dtype, param_dtype)(x), mask
+
+
+def bin_position_inits(embedding: jnp.ndarray, grid: int) -> tuple[Callable, Callable]:
+    """Initialisers (col, row) for the image grid's position tables from the location tokens.
+
+    Column j starts as the embedding of the location token of its centre's x, (j + 0.5) / grid,
+    times sqrt(d_model) (unit per-element scale, like the projected image features it is added to);
+    row i likewise for y, turned by a fixed random rotation so x and y stay apart (without it
+    cell (i, j) and (j, i) would get the same vector). With the output projection tied to the
+    embedding, an image token then carries its coordinates in the very space the Guesser's
+    location tokens are read from, which a model trained from scratch otherwise has to discover
+    (measured in BENCHMARKS.md). The tables are ordinary learned parameters afterwards.
+    """
+    centres = (jnp.arange(grid) + 0.5) / grid
+    ids = BIN_OFFSET + jnp.round(centres * (NUM_BINS - 1)).astype(jnp.int32)
+    d = embedding.shape[-1]
+
+    def col_init(key, shape, dtype=jnp.float32):
+        del key
+        return (embedding[ids] * jnp.sqrt(d)).astype(dtype).reshape(shape)
+
+    def row_init(key, shape, dtype=jnp.float32):
+        rot, _ = jnp.linalg.qr(jax.random.normal(key, (d, d), jnp.float32))
+        return (embedding[ids].astype(jnp.float32) @ rot * jnp.sqrt(d)).astype(dtype).reshape(shape)
+
+    return col_init, row_init
 
 
 class Decoder(nn.Module):

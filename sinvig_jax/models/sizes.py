@@ -61,6 +61,7 @@ def _base() -> ml_collections.ConfigDict:
     c.dtype = "bfloat16"  # compute dtype
     c.param_dtype = "float32"
     c.smooth_bin_init = False  # location-token embeddings smooth in the bin index (encdec.py)
+    c.image_pos = "learned"  # 'learned' | 'bins': image grid positions start as location tokens (encdec.py)
     c.remat = False  # nn.remat each layer (policy nothing_saveable)
     c.scan = False  # nn.scan over layers (params get a leading layer axis)
     return c
