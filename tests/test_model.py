@@ -1,4 +1,5 @@
-"""Model behaviour: shapes, causality, padding invariance, cached decoding, BatchNorm, remat/scan.
+"""Model behaviour: shapes, causality, padding invariance, cached decoding, BatchNorm, remat/scan,
+and the same properties with OFA's relative-position biases (config rel_pos_bias).
 
 One tiny model is built and compiled once per module (fixtures); large variants only go through
 jax.eval_shape (no weights allocated).
@@ -22,8 +23,15 @@ from sinvig_jax.models import (
     param_partition_specs,
     stack_layer_params,
 )
-from sinvig_jax.models.layers import drop_path_rates
-from sinvig_jax.models.resnet import ResNet, resnet_out_channels
+from sinvig_jax.models.layers import (
+    NUM_TEXT_REL,
+    TEXT_BUCKETS,
+    drop_path_rates,
+    encoder_rel_index,
+    num_image_rel,
+    text_rel_buckets,
+)
+from sinvig_jax.models.resnet import ResNet, resnet_out_channels, resnet_stride
 from sinvig_jax.models.sizes import OFA_PARAMS_M
 
 B, IMG, ENC_LEN, DEC_LEN, VOCAB = 2, 16, 10, 8, 64
@@ -214,3 +222,116 @@ def test_param_partition_specs_shard_large_dims():
                            is_leaf=lambda x: isinstance(x, tuple))
     sharded = sum(np.prod(shape) for shape, spec in flat if "fsdp" in tuple(spec))
     assert sharded / sum(np.prod(shape) for shape, _ in flat) > 0.99
+
+
+# -- relative-position bias (rel_pos_bias=True) ------------------------------------------------------
+
+REL_TABLES = ("text_rel_pos", "image_rel_pos")
+
+
+def _randomize_rel_tables(params, seed=1, only=None):
+    """Tables start at zero (as OFA); give them values so every test below depends on them.
+    `only`: (part, table name) to change just that one."""
+    keys = iter(jax.random.split(jax.random.key(seed), 64))
+
+    def change(path, leaf):
+        names = tuple(getattr(k, "key", None) for k in path)
+        hit = names[-1] in REL_TABLES if only is None else (names[0], names[-1]) == only
+        return jax.random.normal(next(keys), leaf.shape) if hit else leaf
+
+    return jax.tree_util.tree_map_with_path(change, params)
+
+
+@pytest.fixture(scope="module")
+def tiny_rel(batch):
+    model = build_model(tiny_config(rel_pos_bias=True))
+    zero_params = jax.jit(lambda r: init_variables(model, r))(jax.random.key(0, impl="rbg"))["params"]
+    params = _randomize_rel_tables(zero_params)
+    forward = jax.jit(lambda p, *xs: model.apply({"params": p}, *xs, train=False))
+    return model, zero_params, params, forward, forward(params, *batch)
+
+
+def test_rel_pos_buckets_and_index():
+    rel = jnp.array([0, 1, -1, 127, 128, -128, 129, 1023, -1023, 5000])
+    mid = TEXT_BUCKETS - 1
+    assert text_rel_buckets(rel).tolist() == [mid, mid + 1, mid - 1, mid + 127, mid + 128, mid - 128,
+                                              mid + 129, 2 * mid, 0, 2 * mid]  # exact to 128, then log
+    far = text_rel_buckets(jnp.arange(1024))
+    assert bool(jnp.all(jnp.diff(far) >= 0)) and int(far[-1]) == NUM_TEXT_REL - 1
+    index = np.asarray(encoder_rel_index(2, 3, 4, 5))  # 2x3 image tokens on a 4-grid table, 5 text
+    span = 7  # 2 * grid - 1
+    centre = NUM_TEXT_REL + 3 * span + 3  # (dy, dx) = (0, 0)
+    assert index.shape == (11, 11) and np.all(np.diag(index)[:6] == centre)
+    assert index[4, 0] == centre + span + 1  # token 4 = (1, 1) vs token 0 = (0, 0)
+    assert index[0, 5] == centre - span - 2  # (0, 0) vs (1, 2)
+    assert np.all(index[6:, 6:] == np.asarray(text_rel_buckets(np.arange(5)[:, None] - np.arange(5))))
+    zero_row = NUM_TEXT_REL + num_image_rel(4)
+    assert np.all(index[:6, 6:] == zero_row) and np.all(index[6:, :6] == zero_row)
+
+
+def test_rel_pos_bias_params_and_effect(tiny, tiny_rel, batch):
+    _, variables, forward_plain, logits_plain = tiny
+    model, zero_params, params, forward, logits = tiny_rel
+    layer, dec_layer = zero_params["encoder"]["layer_0"], zero_params["decoder"]["layer_0"]
+    grid = IMG // resnet_stride(1)  # 4x4 image tokens
+    assert layer["text_rel_pos"].shape == (NUM_TEXT_REL, 4)
+    assert layer["image_rel_pos"].shape == (num_image_rel(grid), 4)
+    assert dec_layer["text_rel_pos"].shape == (NUM_TEXT_REL, 4) and "image_rel_pos" not in dec_layer
+    # Zero tables (the init) leave the model exactly as without the option: same other params.
+    assert max_diff(forward(zero_params, *batch), logits_plain) < 1e-6
+    assert (summary.count_params(zero_params)["total"]
+            - summary.count_params(variables["params"])["total"]) == 2 * (
+                NUM_TEXT_REL * 4 + num_image_rel(grid) * 4) + 2 * NUM_TEXT_REL * 4
+    # Each table is read: changing only it changes the logits.
+    assert max_diff(logits, logits_plain) > 1e-2
+    for only in [("encoder", "text_rel_pos"), ("encoder", "image_rel_pos"),
+                 ("decoder", "text_rel_pos")]:
+        changed = forward(_randomize_rel_tables(zero_params, seed=2, only=only), *batch)
+        assert max_diff(changed, logits_plain) > 1e-3, only
+
+
+def test_rel_pos_bias_causal_and_padding_invariant(tiny_rel, batch):
+    _, _, params, forward, logits = tiny_rel
+    images, enc, dec = batch
+    t = 5
+    changed = forward(params, images, enc, dec.at[:, t].set((dec[:, t] + 1) % VOCAB))
+    assert max_diff(changed[:, :t], logits[:, :t]) < 1e-6
+    assert max_diff(changed[:, t:], logits[:, t:]) > 1e-3
+    padded = jnp.pad(enc, ((0, 0), (0, 5)))
+    diff = max_diff(forward(params, images, padded, dec), logits)
+    assert diff < 1e-5, f"padding changed the output by {diff}"
+    assert max_diff(forward(params, images, padded.at[:, ENC_LEN:].set(7), dec), logits) > 1e-3
+
+
+@pytest.mark.parametrize("cache_len", [DEC_LEN, DEC_LEN - 3])  # shorter cache: bias columns cut
+def test_rel_pos_bias_cached_decoding_matches_full_forward(tiny_rel, batch, cache_len):
+    model, _, params, _, logits = tiny_rel
+    images, enc, dec = batch
+
+    @jax.jit
+    def prefill(params):
+        enc_out, enc_mask = model.apply({"params": params}, images, enc, method=model.encode)
+        return init_cache(model, params, enc_out, enc_mask, cache_len)
+
+    cache = prefill(params)
+    step_fn = jax.jit(make_tokens_to_logits(model, params))
+    steps = []
+    for i in range(cache_len):
+        step_logits, cache = step_fn(dec[:, i : i + 1], cache, i)
+        steps.append(step_logits)
+    diff = max_diff(jnp.stack(steps, axis=1), logits[:, :cache_len])
+    assert diff < 1e-5, f"cached vs full decoding max abs diff {diff}"  # measured ~1e-6
+
+
+def test_rel_pos_bias_scan_remat_match_plain(tiny_rel, batch):
+    _, _, params, _, logits = tiny_rel
+    scanned = build_model(tiny_config(rel_pos_bias=True, scan=True, remat=True))
+    stacked = stack_layer_params(params)
+    shapes = jax.eval_shape(lambda r: init_variables(scanned, r), jax.random.key(0))["params"]
+    assert jax.tree.map(lambda a: a.shape, shapes) == jax.tree.map(lambda a: a.shape, stacked)
+    assert stacked["encoder"]["layers"]["image_rel_pos"].shape[0] == 2  # leading layer axis
+    # Forward only (a second backward compile costs ~20 s here); remat's backward is generic and
+    # covered by test_remat_and_scan_match_plain.
+    out = jax.jit(lambda p: scanned.apply({"params": p}, *batch))(stacked)
+    diff = max_diff(out, logits)
+    assert diff < 1e-5, f"scan+remat vs plain max abs diff {diff}"

@@ -9,6 +9,7 @@ from data_pipelines.tabletop import (
     DONT_UNDERSTAND,
     HELDOUT_COMBOS,
     HELDOUT_STYLE,
+    TRAIN_STYLES,
     SimulatedUser,
     WorldConfig,
     generate_example,
@@ -39,6 +40,17 @@ def test_requests_are_mostly_ambiguous(train):
     rate = np.mean([len(ex.candidates0) >= 2 for ex in train])
     assert rate >= 0.7, rate
     assert all(ex.candidates0 == match(ex.scene, ex.request_desc) for ex in train)
+
+
+def test_refer_split_is_unambiguous_training_language():
+    exs = list(generate_split(CFG.replace(n_refer=40), "refer"))
+    assert len(exs) == 40
+    for ex in exs:
+        assert ex.candidates0 == [ex.target] and not ex.turns, ex.index  # the request alone picks it
+        assert ex.style in TRAIN_STYLES and not ex.heldout_combo
+        assert ex.labeled
+    # its own seed stream: not a copy of train
+    assert exs[0].to_record().to_bytes() != generate_example(CFG, "train", 0).to_record().to_bytes()
 
 
 def test_questions_are_informative_and_dialogue_ends_at_target(train, heldout_splits):

@@ -1,6 +1,6 @@
 """Writes the tabletop world: every split as `DIR/<split>.arrayrecord`, plus `corpus.txt` and `stats.json`.
 
-  python -m data_pipelines.tabletop --out data/tabletop [--seed 0] [--train 4000 --val 300 ...] [--small]
+  python -m data_pipelines.tabletop --out data/tabletop [--seed 0] [--train 4000 --val 300 --refer 8000 ...] [--small]
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ def main(argv=None) -> dict:
     p.add_argument("--test", type=int)
     p.add_argument("--unlabeled", type=int, help="unlabeled images (boxes only)")
     p.add_argument("--hri", type=int, help="examples per hri subset (3 subsets)")
+    p.add_argument("--refer", type=int, help="referring requests without dialogue (grounding data)")
     p.add_argument("--image-size", type=int)
     p.add_argument("--splits", default=",".join(SPLITS), help="comma-separated subset of " + ",".join(SPLITS))
     p.add_argument("--workers", type=int, default=1, help="processes (output is identical for any value)")
@@ -30,7 +31,7 @@ def main(argv=None) -> dict:
 
     cfg = WorldConfig.small() if a.small else WorldConfig()
     kw = {"seed": a.seed, "n_train": a.train, "n_val": a.val, "n_test": a.test, "n_unlabeled": a.unlabeled,
-          "n_hri_per_subset": a.hri, "image_size": a.image_size}
+          "n_hri_per_subset": a.hri, "n_refer": a.refer, "image_size": a.image_size}
     cfg = cfg.replace(**{k: v for k, v in kw.items() if v is not None})
     splits = [s for s in a.splits.split(",") if s]
     bad = [s for s in splits if s not in SPLITS]

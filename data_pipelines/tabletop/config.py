@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 
-SPLITS: tuple[str, ...] = ("train", "val", "test", "unlabeled", "hri")
-LABELED_SPLITS: tuple[str, ...] = ("train", "val", "test", "hri")
+# 'refer' (appended last so the other splits' seeds stay put) is the world's RefCOCO: train-split scenes
+# with an unambiguous referring request and no dialogue, grounding data mixed into every round.
+SPLITS: tuple[str, ...] = ("train", "val", "test", "unlabeled", "hri", "refer")
+LABELED_SPLITS: tuple[str, ...] = ("train", "val", "test", "hri", "refer")
+TRAINING_SPLITS: tuple[str, ...] = ("train", "refer")  # training styles only, no held-out combos
 HRI_SUBSETS: tuple[str, ...] = ("scene", "human", "language")
 # Fixed ids mixed into every example's seed: (seed, split id, index) -> independent streams.
 SPLIT_IDS: dict[str, int] = {name: i for i, name in enumerate(SPLITS)}
@@ -23,6 +26,7 @@ class WorldConfig:
     n_test: int = 500
     n_unlabeled: int = 5000
     n_hri_per_subset: int = 50
+    n_refer: int = 8000
 
     min_objects: int = 3
     max_objects: int = 7
@@ -44,12 +48,12 @@ class WorldConfig:
         if split == "hri":
             return 3 * self.n_hri_per_subset
         return {"train": self.n_train, "val": self.n_val, "test": self.n_test,
-                "unlabeled": self.n_unlabeled}[split]
+                "unlabeled": self.n_unlabeled, "refer": self.n_refer}[split]
 
     @classmethod
     def small(cls, **overrides) -> WorldConfig:
         """A few dozen examples per split, for tests."""
-        kw = dict(n_train=60, n_val=12, n_test=12, n_unlabeled=12, n_hri_per_subset=4)
+        kw = dict(n_train=60, n_val=12, n_test=12, n_unlabeled=12, n_hri_per_subset=4, n_refer=12)
         kw.update(overrides)
         return cls(**kw)
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from data_pipelines.tabletop import annotator, language, vocab
 from data_pipelines.tabletop.annotator import Turn
-from data_pipelines.tabletop.config import HRI_SUBSETS, LABELED_SPLITS, SPLIT_IDS, SPLITS, WorldConfig
+from data_pipelines.tabletop.config import HRI_SUBSETS, LABELED_SPLITS, SPLIT_IDS, SPLITS, TRAINING_SPLITS, WorldConfig
 from data_pipelines.tabletop.scene import ObjectSpec, Scene, layout, render
 from data_pipelines.tabletop.semantics import Description, match
 
@@ -100,7 +100,7 @@ def generate_example(cfg: WorldConfig, split: str, index: int) -> Example:
         mode = "gesture"
     elif hri == "language":
         mode = "selector" if rng.random() < 0.6 else "afford"
-    elif not labeled:
+    elif not labeled or split == "refer":
         mode = "attr"
     else:
         r = rng.random()
@@ -109,11 +109,13 @@ def generate_example(cfg: WorldConfig, split: str, index: int) -> Example:
     ambiguous = {"attr": rng.random() < cfg.p_ambiguous, "afford": True, "selector": False, "gesture": None}[mode]
     if hri is not None:
         ambiguous = True if mode == "attr" else ambiguous
+    if split == "refer":
+        ambiguous = False  # the request alone picks the target: no dialogue
     style = None
     if labeled:
-        styles = vocab.TRAIN_STYLES if split == "train" else vocab.STYLES
+        styles = vocab.TRAIN_STYLES if split in TRAINING_SPLITS else vocab.STYLES
         style = styles[int(rng.integers(len(styles)))]
-    allow_heldout = split != "train" and (split != "unlabeled" or cfg.heldout_in_unlabeled)
+    allow_heldout = split not in TRAINING_SPLITS and (split != "unlabeled" or cfg.heldout_in_unlabeled)
     force_heldout = split in ("val", "test", "hri") and rng.random() < cfg.p_heldout_target
 
     for _ in range(_MAX_ATTEMPTS):
@@ -288,7 +290,10 @@ def _hist(c: collections.Counter) -> dict:
 
 def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *, workers: int = 1,
                   progress: bool = True) -> dict:
-    """Writes `<split>.arrayrecord` for each split, `corpus.txt` (train text) and `stats.json`."""
+    """Writes `<split>.arrayrecord` for each split, `corpus.txt` (train text) and `stats.json`.
+
+    Without 'train' in `splits` the existing corpus is kept and the new splits' stats are merged
+    into an existing stats.json (which must come from the same WorldConfig)."""
     from data_pipelines.records import write_records
 
     out_dir = os.fspath(out_dir)
@@ -330,25 +335,36 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
         if pool:
             pool.close()
             pool.join()
-    with open(os.path.join(out_dir, "corpus.txt.tmp"), "w") as f:
-        f.writelines(line.lower() + "\n" for line in corpus)
-    os.replace(os.path.join(out_dir, "corpus.txt.tmp"), os.path.join(out_dir, "corpus.txt"))
-    train_words = {w for line in corpus for w in words(line)}
+    stats_path = os.path.join(out_dir, "stats.json")
+    if "train" in splits:
+        with open(os.path.join(out_dir, "corpus.txt.tmp"), "w") as f:
+            f.writelines(line.lower() + "\n" for line in corpus)
+        os.replace(os.path.join(out_dir, "corpus.txt.tmp"), os.path.join(out_dir, "corpus.txt"))
+        train_words = {w for line in corpus for w in words(line)}
+        stats.update({"vocabulary_size_train": len(train_words),
+                      "words_not_in_train": sorted(all_words - train_words), "corpus_lines": len(corpus)})
+    elif os.path.exists(stats_path):
+        # Adding splits to an existing dataset: keep its corpus and the other splits' stats.
+        with open(stats_path) as f:
+            old = json.load(f)
+        # Split sizes do not change other splits' examples (each is seeded by seed, split, index).
+        same = lambda c: {k: v for k, v in json.loads(json.dumps(c)).items() if not k.startswith("n_")}  # noqa: E731
+        if same(old.get("config", {})) != same(stats["config"]):
+            raise ValueError(f"{out_dir} was generated with a different WorldConfig; regenerate all splits "
+                             f"or use another --out (old {old.get('config')}, new {stats['config']})")
+        stats = {**old, "splits": {**old.get("splits", {}), **stats["splits"]}}
     stats.update({
         "seconds": round(time.time() - t_start, 2),
-        "vocabulary_size_train": len(train_words),
         "vocabulary_size_all": len(all_words),
-        "words_not_in_train": sorted(all_words - train_words),
-        "corpus_lines": len(corpus),
         "heldout_style": vocab.HELDOUT_STYLE,
         "train_styles": list(vocab.TRAIN_STYLES),
         "heldout_combos": [list(p) for p in vocab.HELDOUT_COMBOS],
         "categories": list(vocab.CATEGORY_NAMES),
         "colours": list(vocab.COLOUR_NAMES),
     })
-    with open(os.path.join(out_dir, "stats.json.tmp"), "w") as f:
+    with open(stats_path + ".tmp", "w") as f:
         json.dump(stats, f, indent=1)
-    os.replace(os.path.join(out_dir, "stats.json.tmp"), os.path.join(out_dir, "stats.json"))
+    os.replace(stats_path + ".tmp", stats_path)
     return stats
 
 

@@ -6,8 +6,9 @@ Parameter tree (`variables['params']`):
   encoder/image_proj, image_row_pos [G, D], image_col_pos [G, D], text_pos [Le, D],
           type_embed [2, D], image_ln, text_ln      (embeddings)
   encoder/layer_{i}/...  or  encoder/layers/... with a leading [L] axis when config.scan
+      with config.rel_pos_bias also text_rel_pos [511, H], image_rel_pos [(2G-1)^2, H]
   encoder/final_ln
-  decoder/pos_embed [Ld, D], embed_ln, layer_{i} | layers, final_ln
+  decoder/pos_embed [Ld, D], embed_ln, layer_{i} | layers (+ text_rel_pos [511, H]), final_ln
 `variables['batch_stats']` exists only for norm='batch'/'frozen_batch'.
 
 Usage:
@@ -30,7 +31,14 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from sinvig_jax.models.layers import DecoderLayer, EncoderLayer, drop_path_rates, layer_norm
+from sinvig_jax.models.layers import (
+    DecoderLayer,
+    EncoderLayer,
+    drop_path_rates,
+    encoder_rel_index,
+    layer_norm,
+    text_rel_buckets,
+)
 from sinvig_jax.models.resnet import ResNet, resnet_stride
 
 PAD_ID = 0  # as sinvig_jax.tokenizer.PAD_ID / BIN_OFFSET / NUM_BINS (kept local: models do not
@@ -113,8 +121,11 @@ class Encoder(nn.Module):
         x = jnp.concatenate([img, txt], axis=1)
         mask = jnp.concatenate([jnp.ones((b, h * w), bool), tokens != PAD_ID], axis=1)
         x = nn.Dropout(c.dropout)(x, deterministic=not train)
-        run = _layer_stack(EncoderLayer, c, c.enc_layers, 1, 2, deterministic=not train)
-        x = run(x, mask[:, None, None, :])
+        rel_index = (encoder_rel_index(h, w, grid, tokens.shape[1])
+                     if c.get("rel_pos_bias", False) else None)
+        run = _layer_stack(EncoderLayer, c, c.enc_layers, 1, 3, deterministic=not train,
+                           image_grid=grid)
+        x = run(x, mask[:, None, None, :], rel_index)
         return layer_norm("final_ln", dtype, param_dtype)(x), mask
 
 
@@ -161,6 +172,7 @@ class Decoder(nn.Module):
             raise ValueError(f"decoder length {t} > max_dec_len {c.max_dec_len}")
         pos_table = self.param("pos_embed", pos_init, (c.max_dec_len, c.d_model), param_dtype)
         position = jnp.zeros((), jnp.int32)
+        stepping = False
         if decode:
             # The cache holds the next position (one scalar for all layers) and the encoder mask,
             # so a decoding loop only needs (ids, cache). The first call (no cache yet) prefills.
@@ -181,9 +193,15 @@ class Decoder(nn.Module):
         x = self.shared_embed(dec_inputs) + pos.astype(dtype)
         x = layer_norm("embed_ln", dtype, param_dtype)(x)
         x = nn.Dropout(c.dropout)(x, deterministic=not train)
-        run = _layer_stack(DecoderLayer, c, c.dec_layers, 2, 4, deterministic=not train,
+        rel_index = None
+        if c.get("rel_pos_bias", False):
+            # A step's query sits at `position`; its keys are the cache slots, which number at
+            # most max_dec_len (attention drops the columns beyond the cache length).
+            keys = jnp.arange(c.max_dec_len if stepping else t)
+            rel_index = text_rel_buckets((position + jnp.arange(t))[:, None] - keys[None, :])
+        run = _layer_stack(DecoderLayer, c, c.dec_layers, 2, 5, deterministic=not train,
                            decode=decode)
-        x = run(x, enc_out, enc_mask[:, None, None, :], position)
+        x = run(x, enc_out, enc_mask[:, None, None, :], position, rel_index)
         return layer_norm("final_ln", dtype, param_dtype)(x)
 
 

@@ -1,11 +1,22 @@
 """Transformer building blocks: attention (with KV cache), NormFormer FFN, pre-LN layers.
 
-Position scheme (a documented simplification of OFA): OFA feeds positions only as attention biases
-(absolute 1-D text / 2-D image embeddings projected through extra q/k matrices into a bias shared by
-all layers, plus per-layer relative-bias tables). Here learned absolute positions are ADDED to the
-embeddings instead (1-D for text, row + column for the image grid; see `encdec.py`), and there is no
-relative bias. Consequences: ~5M fewer parameters at huge scale (OFA's position q/k projections) and
-padding invariance holds exactly, since pads are masked out of every attention.
+Positions. OFA feeds positions only as attention biases: absolute 1-D text / 2-D image embeddings
+projected through extra q/k matrices into a bias shared by all layers, PLUS per-layer relative
+bias tables. Here the absolute part is simplified: learned absolute positions are ADDED to the
+embeddings (1-D for text, row + column for the image grid; see `encdec.py`), ~5M fewer parameters
+at huge scale (OFA's position q/k projections). The relative part is OFA's, behind the config
+switch `rel_pos_bias` (default off, so the two schemes can be measured against each other):
+- every encoder layer has two zero-initialised tables (as OFA): `text_rel_pos` [2*256-1, H]
+  indexed by the signed text distance (query - key) in OFA's log buckets (`text_rel_buckets`:
+  exact up to +-128, log-spaced up to +-1023, clamped beyond; token_bucket_size 256), and
+  `image_rel_pos` [(2G-1)^2, H] indexed by the 2-D grid offset (dy, dx) of two image tokens
+  (G = the configured image grid; OFA uses a fixed 42-wide bucket grid, which only adds unused
+  rows). Text<->image pairs get no relative bias, as in OFA (they only see the absolute positions);
+- every decoder layer has its own `text_rel_pos` for its causal self-attention;
+- the bias [H, Tq, Tk] (float32) is added to the scaled attention logits before masking, per
+  head, shared by the batch. Text positions count from the first text token and pads sit at the
+  end, so padding invariance still holds exactly (pads are masked out of every attention). A
+  cached decoding step at position p uses bias row p against all cache slots.
 
 NormFormer extras (`normformer=True`): LayerNorm after each attention, LayerNorm on the FFN hidden
 layer and a learned per-head scale on the attention output. Blocks are pre-LN. GELU uses the tanh
@@ -22,15 +33,69 @@ Every per-layer cache array has the batch as leading axis (so beam search can ti
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 NEG_INF = -1e9  # added to masked attention logits (in float32)
 
 dense_init = nn.initializers.xavier_uniform()
+
+
+# Relative-position buckets (config.rel_pos_bias), as OFA's make_token_bucket_position with its
+# defaults token_bucket_size=256 and max_position=1024.
+TEXT_BUCKETS = 256
+TEXT_MAX_DISTANCE = 1024
+NUM_TEXT_REL = 2 * TEXT_BUCKETS - 1  # signed buckets -255..255
+
+
+def _abs_distance_buckets() -> np.ndarray:
+    """Bucket of each |distance| 0..TEXT_MAX_DISTANCE-1 (OFA's formula, float32 like OFA's torch)."""
+    mid = TEXT_BUCKETS // 2
+    dist = np.arange(TEXT_MAX_DISTANCE)
+    safe = np.maximum(dist, mid).astype(np.float32)  # the log branch is only taken above mid
+    scale = np.float32(math.log((TEXT_MAX_DISTANCE - 1) / mid))
+    log_pos = mid + np.ceil(np.log(safe / np.float32(mid)) / scale * (mid - 1))
+    return np.minimum(np.where(dist <= mid, dist, log_pos), TEXT_BUCKETS - 1).astype(np.int32)
+
+
+_ABS_BUCKETS = _abs_distance_buckets()
+
+
+def text_rel_buckets(rel: jnp.ndarray) -> jnp.ndarray:
+    """Signed relative distance (query - key; int array, may be traced) -> row of a
+    [NUM_TEXT_REL, H] table. A lookup into a precomputed table, so traced (cached decoding) and
+    static (full forward) positions always get the same bucket."""
+    rel = jnp.asarray(rel, jnp.int32)
+    bucket = jnp.asarray(_ABS_BUCKETS)[jnp.minimum(jnp.abs(rel), TEXT_MAX_DISTANCE - 1)]
+    return jnp.sign(rel) * bucket + TEXT_BUCKETS - 1
+
+
+def num_image_rel(grid: int) -> int:
+    """Rows of the image relative-position table: one per 2-D offset on a grid x grid image."""
+    return (2 * grid - 1) ** 2
+
+
+def encoder_rel_index(h: int, w: int, grid: int, text_len: int) -> jnp.ndarray:
+    """[S, S] int32 rows (S = h*w + text_len: image tokens row-major, then text) into an encoder
+    layer's concatenated table [text_rel_pos; image_rel_pos; zero row] (see `rel_pos_bias`):
+    text pairs by bucketed distance, image pairs by (dy, dx) on the grid, text<->image pairs the
+    zero row (no relative bias, as OFA)."""
+    pos = jnp.arange(h * w)
+    row, col = pos // w, pos % w
+    span = 2 * grid - 1
+    image = NUM_TEXT_REL + ((row[:, None] - row[None, :] + grid - 1) * span
+                            + col[:, None] - col[None, :] + grid - 1)
+    t = jnp.arange(text_len)
+    text = text_rel_buckets(t[:, None] - t[None, :])
+    cross = NUM_TEXT_REL + num_image_rel(grid)
+    top = jnp.concatenate([image, jnp.full((h * w, text_len), cross, jnp.int32)], axis=1)
+    bottom = jnp.concatenate([jnp.full((text_len, h * w), cross, jnp.int32), text], axis=1)
+    return jnp.concatenate([top, bottom], axis=0).astype(jnp.int32)
 
 
 def drop_path_rates(max_rate: float, num_layers: int) -> list[float]:
@@ -43,7 +108,9 @@ def drop_path_rates(max_rate: float, num_layers: int) -> list[float]:
 class MultiHeadAttention(nn.Module):
     """Multi-head dot-product attention; softmax in float32.
 
-    `mask` is boolean, broadcastable to [B, H, Tq, Tk], True = attend. `causal=True` adds the causal
+    `mask` is boolean, broadcastable to [B, H, Tq, Tk], True = attend. `bias` (float32 [H, Tq, Tk'],
+    Tk' >= Tk, optional) is added to the logits; key columns beyond Tk are dropped, so a decoder can
+    build a step's bias against its whole position range. `causal=True` adds the causal
     mask itself (and, while decoding step by step, masks cache slots after `cache_index`).
     `cross=True` marks encoder-decoder attention (its K/V are cached once while decoding).
     """
@@ -60,7 +127,8 @@ class MultiHeadAttention(nn.Module):
 
     @nn.compact
     def __call__(self, x: jnp.ndarray, kv: jnp.ndarray | None, mask: jnp.ndarray | None = None,
-                 cache_index: jnp.ndarray | None = None) -> jnp.ndarray:
+                 cache_index: jnp.ndarray | None = None, bias: jnp.ndarray | None = None
+                 ) -> jnp.ndarray:
         d_model = x.shape[-1]
         if d_model % self.num_heads:
             raise ValueError(f"d_model {d_model} not divisible by num_heads {self.num_heads}")
@@ -102,6 +170,8 @@ class MultiHeadAttention(nn.Module):
             mask = causal if mask is None else mask & causal
 
         logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32)
+        if bias is not None:
+            logits = logits + bias[None, :, :, : k.shape[1]].astype(jnp.float32)
         if mask is not None:
             logits = jnp.where(mask, logits, NEG_INF)
         weights = jax.nn.softmax(logits, axis=-1)
@@ -169,14 +239,32 @@ class _Block(nn.Module):
 
     def attn_sublayer(self, name: str, x: jnp.ndarray, kv: jnp.ndarray | None,
                       mask: jnp.ndarray | None, rate: Any, cache_index: Any = None,
-                      **attn_kw: Any) -> jnp.ndarray:
+                      bias: jnp.ndarray | None = None, **attn_kw: Any) -> jnp.ndarray:
         """x + drop_path(dropout([post-LN](attention(LN(x), kv)))); kv None = self-attention."""
         dtype, param_dtype = self._dtypes()
         h = layer_norm(f"{name}_ln", dtype, param_dtype)(x)
-        h = self.attention(name, **attn_kw)(h, kv, mask, cache_index)
+        h = self.attention(name, **attn_kw)(h, kv, mask, cache_index, bias)
         if self.config.normformer:
             h = layer_norm(f"{name}_post_ln", dtype, param_dtype)(h)
         return self.residual(x, h, rate)
+
+    def rel_pos_bias(self, index: jnp.ndarray | None, image_grid: int = 0
+                     ) -> jnp.ndarray | None:
+        """float32 [H, Tq, Tk] from this layer's zero-initialised relative-position tables (OFA's
+        per-layer rel_pos_table_list), or None when `index` is None (config.rel_pos_bias off).
+        `index` rows address [text_rel_pos; image_rel_pos; zero row] (image parts only with
+        `image_grid`, the encoder)."""
+        if index is None:
+            return None
+        _, param_dtype = self._dtypes()
+        heads = self.config.num_heads
+        zeros = nn.initializers.zeros
+        tables = [self.param("text_rel_pos", zeros, (NUM_TEXT_REL, heads), param_dtype)]
+        if image_grid:
+            tables += [self.param("image_rel_pos", zeros, (num_image_rel(image_grid), heads),
+                                  param_dtype), jnp.zeros((1, heads), param_dtype)]
+        table = jnp.concatenate(tables).astype(jnp.float32)
+        return jnp.moveaxis(table[index], -1, 0)
 
     def ffn_sublayer(self, x: jnp.ndarray, rate: Any) -> jnp.ndarray:
         c = self.config
@@ -188,25 +276,38 @@ class _Block(nn.Module):
 
 
 class EncoderLayer(_Block):
-    """Pre-LN self-attention + FFN. Returns (x, None) so it can be nn.scan'ned."""
+    """Pre-LN self-attention + FFN. Returns (x, None) so it can be nn.scan'ned.
+
+    `rel_index` ([S, S] from `encoder_rel_index`, or None) switches the relative-position bias on;
+    `image_grid` sizes its image table.
+    """
+
+    image_grid: int = 0
 
     @nn.compact
-    def __call__(self, x: jnp.ndarray, mask: jnp.ndarray, drop_path_rate: Any
-                 ) -> tuple[jnp.ndarray, None]:
-        x = self.attn_sublayer("self_attn", x, None, mask, drop_path_rate)
+    def __call__(self, x: jnp.ndarray, mask: jnp.ndarray, drop_path_rate: Any,
+                 rel_index: jnp.ndarray | None = None) -> tuple[jnp.ndarray, None]:
+        bias = self.rel_pos_bias(rel_index, self.image_grid)
+        x = self.attn_sublayer("self_attn", x, None, mask, drop_path_rate, bias=bias)
         return self.ffn_sublayer(x, drop_path_rate), None
 
 
 class DecoderLayer(_Block):
-    """Pre-LN causal self-attention + cross-attention + FFN. Returns (x, None) for nn.scan."""
+    """Pre-LN causal self-attention + cross-attention + FFN. Returns (x, None) for nn.scan.
+
+    `rel_index` ([T, >=T] text buckets of query vs key positions, or None) switches the
+    self-attention's relative-position bias on.
+    """
 
     decode: bool = False
 
     @nn.compact
     def __call__(self, x: jnp.ndarray, enc_out: jnp.ndarray | None, cross_mask: jnp.ndarray,
-                 drop_path_rate: Any, cache_index: jnp.ndarray) -> tuple[jnp.ndarray, None]:
+                 drop_path_rate: Any, cache_index: jnp.ndarray,
+                 rel_index: jnp.ndarray | None = None) -> tuple[jnp.ndarray, None]:
         x = self.attn_sublayer("self_attn", x, None, None, drop_path_rate, cache_index,
-                               causal=True, decode=self.decode)
+                               bias=self.rel_pos_bias(rel_index), causal=True,
+                               decode=self.decode)
         x = self.attn_sublayer("cross_attn", x, enc_out, cross_mask, drop_path_rate,
                                cross=True, decode=self.decode)
         return self.ffn_sublayer(x, drop_path_rate), None

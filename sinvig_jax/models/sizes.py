@@ -62,6 +62,7 @@ def _base() -> ml_collections.ConfigDict:
     c.param_dtype = "float32"
     c.smooth_bin_init = False  # location-token embeddings smooth in the bin index (encdec.py)
     c.image_pos = "learned"  # 'learned' | 'bins': image grid positions start as location tokens (encdec.py)
+    c.rel_pos_bias = False  # OFA's per-layer relative-position bias tables (models/layers.py)
     c.remat = False  # nn.remat each layer (policy nothing_saveable)
     c.scan = False  # nn.scan over layers (params get a leading layer axis)
     return c
