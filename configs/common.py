@@ -20,6 +20,8 @@ def base_config() -> ml_collections.ConfigDict:
     # Task examples made from each dialogue record (relative weights; 0 disables a task).
     c.data.tasks = {"questioner": 1.0, "guesser": 1.0, "oracle_answer": 1.0, "oracle_request": 0.5,
                     "caption": 0.25, "stop": 1.0}
+    # {mixture source: {task: weight}} overriding data.tasks for that source (e.g. grounding-only sets).
+    c.data.source_tasks = {}
     c.data.batch_size = 32  # global batch
     c.data.num_workers = 0  # grain worker processes (0 = in-process)
     c.data.shuffle_seed = 0

@@ -134,17 +134,23 @@ def _shapes(config) -> tuple[int, int, int]:
     return int(m.image_size), int(m.max_enc_text_len), int(m.max_dec_len)
 
 
-def task_weights(config) -> dict[Task, float]:
-    """Enabled tasks of `config.data.tasks` with their weights (unknown names raise ValueError)."""
+def task_weights(config, source: str | None = None) -> dict[Task, float]:
+    """Enabled tasks with their weights (unknown names raise ValueError): `config.data.tasks`, or for
+    a mixture `source` listed in `config.data.source_tasks` that source's own task weights (e.g. a
+    referring-expression set used for grounding only)."""
+    where, tasks = "config.data.tasks", config.data.tasks
+    per_source = dict(config.data.get("source_tasks", None) or {})
+    if source is not None and source in per_source:
+        where, tasks = f"config.data.source_tasks.{source}", per_source[source]
     out = {}
-    for name, w in dict(config.data.tasks).items():
+    for name, w in dict(tasks).items():
         try:
             task = Task(name)
         except ValueError:
-            raise ValueError(f"config.data.tasks: unknown task {name!r}; expected one of "
+            raise ValueError(f"{where}: unknown task {name!r}; expected one of "
                              f"{[t.value for t in Task]}") from None
         if float(w) < 0:
-            raise ValueError(f"config.data.tasks.{name}: negative weight {w}")
+            raise ValueError(f"{where}.{name}: negative weight {w}")
         if float(w) > 0:
             out[task] = float(w)
     return out
@@ -359,9 +365,14 @@ class _ToExample:
         self.names = list(names)
         self.sources = [grain.sources.ArrayRecordDataSource([p]) for p in paths]
         self.tok, self.config, self.seed = tok, config, int(seed)
-        self.weights = task_weights(config)
-        if not self.weights:
-            raise ValueError("config.data.tasks enables no task")
+        unknown = set(dict(config.data.get("source_tasks", None) or {})) - set(self.names)
+        if unknown:
+            raise ValueError(f"config.data.source_tasks names {sorted(unknown)}, which are not mixture "
+                             f"sources {self.names}")
+        self.weights = [task_weights(config, n) for n in self.names]
+        for n, w in zip(self.names, self.weights, strict=True):
+            if not w:
+                raise ValueError(f"no task enabled for mixture source {n!r} (config.data.tasks / source_tasks)")
         self.keys = [_source_key(n) for n in self.names]
 
     def __call__(self, item: np.ndarray) -> dict[str, Any]:
@@ -370,7 +381,7 @@ class _ToExample:
         try:
             record = rec_lib.Record.from_bytes(self.sources[sid][idx])
             rng = np.random.default_rng((self.seed, self.keys[sid], epoch, idx))
-            ex = sample_example(record, self.tok, self.config, rng, self.weights)
+            ex = sample_example(record, self.tok, self.config, rng, self.weights[sid])
         except _Unlabeled as e:
             return {_REJECT_KEY: "unlabeled", "msg": f"{where}: {e}"}
         except rec_lib.InvalidRecordError as e:

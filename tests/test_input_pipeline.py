@@ -215,6 +215,25 @@ def test_mixture_proportions_in_batches_and_weight_zero(tokenizer, tmp_path):
         ip.make_train_iterator(_config(tmp_path, {"gen": 0.0}), tokenizer, process_index=0, process_count=1)
 
 
+def test_source_tasks_override_the_task_weights_per_source(tokenizer, tmp_path):
+    _write(tmp_path / "dial.arrayrecord", 30, "dial")
+    _write(tmp_path / "refer.arrayrecord", 30, "refer")
+    cfg = _config(tmp_path, {"dial": 1.0, "refer": 1.0}, batch=60)
+    cfg.data.source_tasks = {"refer": {"guesser": 1.0}}
+    it = ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+    b = [x for x in _take(it, 4)]
+    src, task = np.concatenate([x["source_id"] for x in b]), np.concatenate([x["task_id"] for x in b])
+    guesser = ip.TASK_IDS[Task.GUESSER]
+    assert (task[src == 1] == guesser).all()  # refer: grounding only
+    assert len(set(task[src == 0].tolist())) >= 4  # dial: every task of data.tasks
+    cfg.data.source_tasks = {"nope": {"guesser": 1.0}}
+    with pytest.raises(ValueError, match="not mixture sources"):
+        ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+    cfg.data.source_tasks = {"refer": {"guesser": 0.0}}
+    with pytest.raises(ValueError, match="no task enabled for mixture source 'refer'"):
+        ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+
+
 def test_deterministic_and_seed_dependent(tokenizer, tmp_path):
     _write(tmp_path / "a.arrayrecord", 20, "a")
     make = lambda seed: ip.make_train_iterator(_config(tmp_path, {"a": 1.0}, seed=seed), tokenizer,
