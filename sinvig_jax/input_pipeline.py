@@ -161,6 +161,9 @@ def _applicable(record: rec_lib.Record, task: Task) -> bool:
         return bool(record.turns)
     if task == Task.CAPTION:
         return bool(record.caption.strip())
+    if task == Task.DETECTION:
+        return len(record.boxes) > 0 and len(record.labels) == len(record.boxes) and all(
+            str(x).strip() for x in record.labels)
     return True
 
 
@@ -211,6 +214,14 @@ def _make_example(record: rec_lib.Record, task: Task, k: int, image: np.ndarray,
     elif task == Task.STOP:
         prompt = prompts.build_prompt(task, request=record.request, turns=turns[:k])
         target = prompts.stop_target(k, len(turns))
+    elif task == Task.DETECTION:
+        k = 0
+        prompt = prompts.build_prompt(task)
+        try:
+            all_bins = np.stack([tk.box_to_bins(b, record.width, record.height) for b in record.boxes])
+        except tk.BoxError as e:
+            raise rec_lib.InvalidRecordError(f"record {record.name}: a box {e}") from e
+        target = prompts.detection_target(record.labels, all_bins)
     else:
         raise ValueError(f"unknown task {task}")
     enc = prompts.encode_prompt(tok, prompt, max_enc)

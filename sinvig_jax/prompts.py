@@ -17,6 +17,7 @@ role; the instruction alone selects the role. Instructions are the paper's.
 | ORACLE_REQUEST  | (empty)                                   | target | the initial request   |
 | CAPTION         | (none)                                    |        | caption               |
 | STOP            | request + k turns                         |        | "yes" iff k == all    |
+| DETECTION       | (none)                                    |        | label + 4 bins each, x0 order |
 
 Truncation of long dialogues drops the OLDEST question/answer turns first, then the request, and as a
 last resort keeps only the tail of the newest utterance; the instruction header and the region are
@@ -41,6 +42,7 @@ class Task(enum.StrEnum):
     ORACLE_REQUEST = "oracle_request"
     CAPTION = "caption"
     STOP = "stop"
+    DETECTION = "detection"  # OFA's detection pre-training task: every object's label and box
 
 
 INSTRUCTIONS = {
@@ -50,7 +52,9 @@ INSTRUCTIONS = {
     Task.ORACLE_REQUEST: "be helpful, and answer questions.",
     Task.CAPTION: "what do you see?",
     Task.STOP: "is it clear?",
+    Task.DETECTION: "what are the objects in the image?",
 }
+NO_CONTEXT_TASKS = (Task.CAPTION, Task.DETECTION)  # image only: no #context line
 ORACLE_TASKS = (Task.ORACLE_ANSWER, Task.ORACLE_REQUEST)
 HUMAN, AGENT = "human", "agent"
 
@@ -72,7 +76,7 @@ class Prompt:
     def text(self) -> str:
         """The full, untruncated encoder text (for logs and people)."""
         s = self.header
-        if self.task != Task.CAPTION:
+        if self.task not in NO_CONTEXT_TASKS:
             s += '\n#context: "' + " ".join(f"{sp}: {u}" for sp, u in self.utterances) + '"'
         if self.region_bins is not None:
             s += "\n#region: " + tk.bins_text(self.region_bins)
@@ -123,7 +127,7 @@ def encode_prompt(tok: tk.Tokenizer, prompt: Prompt, max_len: int) -> np.ndarray
     """Encoder token ids (int32, unpadded, <= max_len), truncating the oldest turns first."""
     head = [tk.BOS_ID] + tok.encode(prompt.header)
     tail: list[int] = []
-    if prompt.task != Task.CAPTION:
+    if prompt.task not in NO_CONTEXT_TASKS:
         head += tok.encode('\n#context: "')
         tail += tok.encode('"')
     if prompt.region_bins is not None:
@@ -147,9 +151,29 @@ def encode_prompt(tok: tk.Tokenizer, prompt: Prompt, max_len: int) -> np.ndarray
     return np.asarray(head + body + tail, np.int32)
 
 
-def encode_target(tok: tk.Tokenizer, task: Task | str, target: str | Sequence[int], max_len: int) -> np.ndarray:
-    """Decoder ids `<s> target </s>` (int32, <= max_len). For the GUESSER, target is the 4 bins."""
+def detection_target(labels: Sequence[str], bins: np.ndarray) -> list[tuple[str, tuple[int, ...]]]:
+    """DETECTION target: (label, 4 bins) per object, ordered left to right (x0, then y0)."""
+    bins = np.asarray(bins, np.int64).reshape(-1, 4)
+    if len(labels) != len(bins) or not len(bins):
+        raise PromptError(f"detection needs one label per box, got {len(labels)} labels for {len(bins)} boxes")
+    order = sorted(range(len(bins)), key=lambda i: (int(bins[i, 0]), int(bins[i, 1]), i))
+    return [(_clean(labels[i], f"label of box {i}"), tuple(int(b) for b in bins[i])) for i in order]
+
+
+def encode_target(tok: tk.Tokenizer, task: Task | str, target, max_len: int) -> np.ndarray:
+    """Decoder ids `<s> target </s>` (int32, <= max_len). For the GUESSER, target is the 4 bins; for
+    DETECTION the `detection_target` list, cut after the last object that fits whole."""
     task = Task(task)
+    if task == Task.DETECTION:
+        body: list[int] = []
+        for label, bins in target:
+            obj = tok.encode(label) + [int(b) + tk.BIN_OFFSET for b in bins]
+            if len(body) + len(obj) > max_len - 2:
+                break
+            body += obj
+        if not body:
+            raise PromptError(f"max_dec_len {max_len} cannot hold one detection object")
+        return np.asarray([tk.BOS_ID] + body + [tk.EOS_ID], np.int32)
     if task == Task.GUESSER:
         bins = [int(b) for b in target]
         if len(bins) != 4:

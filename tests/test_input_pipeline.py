@@ -12,6 +12,7 @@ from PIL import Image
 from configs import common
 from data_pipelines import records as rec_lib
 from sinvig_jax import input_pipeline as ip
+from sinvig_jax import prompts
 from sinvig_jax import tokenizer as tk
 from sinvig_jax.prompts import Task
 
@@ -120,6 +121,16 @@ def test_every_task_has_the_right_prompt_and_target(tokenizer, tmp_path):
     assert _enc_text(tokenizer, cap) == _squash("#instruction: what do you see?")
     assert tokenizer.decode(cap["dec_targets"]) == rec.caption
 
+    (det,) = by_task[Task.DETECTION]  # every object, left to right: cup (x0 = 2) then bowl (x0 = 12)
+    assert _enc_text(tokenizer, det) == _squash("#instruction: what are the objects in the image?")
+    cup = tk.box_to_bins([2, 2, 10, 8], 24, 16)
+    want = [*tokenizer.encode("cup"), *(cup + tk.BIN_OFFSET), *tokenizer.encode("bowl"), *(bins + tk.BIN_OFFSET),
+            tk.EOS_ID]
+    np.testing.assert_array_equal(det["dec_targets"][: int(det["dec_mask"].sum())], want)
+    short = prompts.encode_target(tokenizer, Task.DETECTION, prompts.detection_target(["cup", "bowl"],
+                                                                                      [cup, bins]), len(want))
+    assert list(short[1:]) == [*want[: len(tokenizer.encode("cup")) + 4], tk.EOS_ID]  # cut after whole objects
+
     yes, no = sorted(by_task[Task.STOP], key=lambda e: -int(e["turn"]))
     assert int(yes["turn"]) == 3 and tokenizer.decode(yes["dec_targets"]) == "yes"
     assert int(no["turn"]) < 3 and tokenizer.decode(no["dec_targets"]) == "no"
@@ -137,13 +148,13 @@ def test_every_task_has_the_right_prompt_and_target(tokenizer, tmp_path):
 def test_record_without_turns_skips_turn_tasks_and_weight_zero_disables_a_task(tokenizer, tmp_path):
     cfg = _config(tmp_path, {}, tasks={t.value: 1.0 for t in Task} | {"caption": 0.0})
     exs = ip.expand_record(_record(turns=[]), tokenizer, cfg, np.random.default_rng(0))
-    assert sorted(ip.TASKS[int(e["task_id"])].value for e in exs) == ["guesser", "oracle_request", "stop"]
+    assert sorted(ip.TASKS[int(e["task_id"])].value for e in exs) == ["detection", "guesser", "oracle_request", "stop"]
     (stop,) = [e for e in exs if ip.TASKS[int(e["task_id"])] == Task.STOP]
     assert tokenizer.decode(stop["dec_targets"]) == "yes"
     # sampling (training) never picks a task the record cannot give or a disabled one
     rng = np.random.default_rng(1)
     picked = {ip.TASKS[int(ip.sample_example(_record(turns=[]), tokenizer, cfg, rng)["task_id"])] for _ in range(60)}
-    assert picked == {Task.GUESSER, Task.ORACLE_REQUEST, Task.STOP}
+    assert picked == {Task.DETECTION, Task.GUESSER, Task.ORACLE_REQUEST, Task.STOP}
     with pytest.raises(ValueError, match="unknown task 'nonsense'"):
         ip.task_weights(_config(tmp_path, {}, tasks={"nonsense": 1.0}))
 
