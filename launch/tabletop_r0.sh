@@ -11,6 +11,8 @@ shift $(( $# > 2 ? 2 : $# )) || true
 
 if [ ! -f "$DATA/stats.json" ]; then
   python -m data_pipelines.tabletop --out "$DATA"
+elif [ ! -f "$DATA/refer.arrayrecord" ]; then  # a world written before the refer split existed
+  python -m data_pipelines.tabletop --out "$DATA" --splits refer
 fi
 if [ ! -f "$DATA/tokenizer.model" ]; then
   python -m sinvig_jax.tokenizer --corpus "$DATA/corpus.txt" --out "$DATA/tokenizer.model" --vocab_size 1536
