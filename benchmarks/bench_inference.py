@@ -9,9 +9,11 @@ box), median and p90 over --turns turns after warm-up, at each --beams size; the
 cycles through 0..3 earlier turns (warm-up covers the same contexts, so no compile is timed). Self-play
 throughput is games/s of `SelfPlayEngine` with the model Oracle stating the request, one game at a
 time (batch 1) vs --batch games at once; by default the stop threshold is above 1 so every game plays
-max_turns full turns (the worst case, and the same work at both batch sizes). Images are fresh random
---image_wh pictures each run (preprocessing included in self-play; latency reuses one prepared image,
-as the chat does).
+max_turns full turns (the worst case, and the same work at both batch sizes). Each timed self-play run
+is preceded by an untimed play of the same games (greedy decoding is deterministic, so the timed run
+meets only shapes compiled then: batch and encoder-text length buckets). Images are given as PIL images,
+so preprocessing is included in self-play; latency reuses one prepared image, as the chat does. The
+header gives the load average at the start: the CPU may be shared with other jobs.
 
 Random weights rarely emit EOS, so every question and answer runs to max_question_len tokens: an
 upper bound for a trained model. Without a tokenizer file (e.g. sinvig_huge with random weights) a
@@ -92,13 +94,14 @@ def make_games(n: int, wh: tuple[int, int], seed: int) -> list[GameSpec]:
 
 
 def bench_selfplay(engine: SelfPlayEngine, batch: int, alone_games: int, wh) -> dict[str, float]:
-    engine.play(make_games(batch, wh, 0))  # warm-up: compiles the batched shapes
     games = make_games(batch, wh, 1)
+    engine.play(games)  # warm-up: compiles every shape the timed run uses
     t0 = time.perf_counter()
     results = engine.play(games)
     batched_s = time.perf_counter() - t0
-    engine.play(make_games(1, wh, 2))  # warm-up at batch 1
     games = make_games(alone_games, wh, 3)
+    for g in games:  # warm-up at batch 1
+        engine.play([g])
     t0 = time.perf_counter()
     for g in games:
         engine.play([g])
@@ -152,7 +155,8 @@ def main(argv=None) -> int:
     header = (f"model {config.model.get('variant', '')} {n_params / 1e6:.1f}M params, {source}; "
               f"{dev.platform} {getattr(dev, 'device_kind', '')} x{jax.device_count()}, jax {jax.__version__}, "
               f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; image {wh[0]}x{wh[1]} -> "
-              f"{config.model.image_size}px; max_question_len {base.max_text_len}")
+              f"{config.model.image_size}px; max_question_len {base.max_text_len}; load average "
+              f"{' '.join(f'{x:.1f}' for x in os.getloadavg())} (1/5/15 min) at start")
     print(header, file=sys.stderr)
 
     rows = []

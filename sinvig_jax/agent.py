@@ -11,6 +11,11 @@ the original image), `answer` / `request` (Oracle, given the target box) and `ca
 batched form (`*_batch`, lists in, lists/arrays out) that the self-play engine uses; the single-query
 methods are thin wrappers over them.
 
+Image features: the ResNet half of the encoder depends on the image only, not on the prompt, so a
+caller that asks several roles about the same images computes `feats = agent.image_features(images)`
+once and passes `features=feats` (or `feats.take(rows)`, rows aligned with the queries) to every
+batched role; without it each call computes them itself. `step` does this for its two calls.
+
 Design choices:
 - Step: the stop predictor is consulted before every turn (TiO); the agent grounds when
   p_yes >= decode.stop_threshold or when `max_turns` questions were asked, else asks.
@@ -19,8 +24,11 @@ Design choices:
   to a yes/no question ("is it this one?" / "no, the one on the left"); the previous box itself is
   validated but not shown to the model (its prompts have no place for it).
 - Bucketing: a batch is split into chunks of at most `max_batch` rows, each padded (by repeating
-  its first row) to the next power of two, and encoder text is padded to a power of two >= 64
-  (capped at the model's max_enc_text_len), so jit compiles a bounded set of shapes.
+  its first row) to the next power of two, and each chunk's encoder text is padded to the smallest
+  of `length_buckets(max_enc_text_len)` (16, 24, 32, 48, 64, 96, ...: powers of two and 1.5x powers
+  of two, at most a third padding) that holds its longest prompt, so jit compiles a bounded set of
+  shapes while short prompts do not pay for max_enc_text_len. Pads are masked out of every attention,
+  so the padded length changes no output (up to float32 summation order).
 - An empty generated utterance is recorded as EMPTY_UTTERANCE so a dialogue always stays a valid prompt.
 """
 
@@ -42,7 +50,7 @@ from PIL import Image
 
 from sinvig_jax import prompts
 from sinvig_jax import tokenizer as tk
-from sinvig_jax.inference import RoleModel, box_tokens_to_pixels
+from sinvig_jax.inference import ImageFeatures, RoleModel, box_tokens_to_pixels
 from sinvig_jax.prompts import Task
 
 log = logging.getLogger(__name__)
@@ -204,6 +212,18 @@ def power_of_two_buckets(max_size: int, min_size: int = 1) -> tuple[int, ...]:
     return (*sizes, max_size)
 
 
+def length_buckets(max_size: int, min_size: int = 16) -> tuple[int, ...]:
+    """(min_size, 1.5*min_size, 2*min_size, 3*min_size, 4*min_size, ...) below max_size, then max_size:
+    a padded length is at most 1.5x the needed one (plus min_size), with ~2 sizes per doubling."""
+    sizes, s = [], max(1, min_size)
+    while s < max_size:
+        sizes.append(s)
+        if s * 3 // 2 < max_size and s % 2 == 0:
+            sizes.append(s * 3 // 2)
+        s *= 2
+    return (*sizes, max_size)
+
+
 def bucket(n: int, sizes: Sequence[int]) -> int:
     """The smallest size >= n."""
     for s in sizes:
@@ -267,8 +287,7 @@ class Agent:
         self.max_enc_len = int(config.model.max_enc_text_len)
         self.max_batch = int(max_batch)
         self.batch_buckets = power_of_two_buckets(self.max_batch)
-        self.enc_buckets = tuple(sorted(enc_buckets)) if enc_buckets else \
-            power_of_two_buckets(self.max_enc_len, min(64, self.max_enc_len))
+        self.enc_buckets = tuple(sorted(enc_buckets)) if enc_buckets else length_buckets(self.max_enc_len)
         if self.enc_buckets[-1] != self.max_enc_len:
             raise ValueError(f"enc_buckets {self.enc_buckets} must end at max_enc_text_len {self.max_enc_len}")
 
@@ -303,23 +322,46 @@ class Agent:
         return cls(config, variables, tokenizer, **options)
 
     # -- plumbing ---------------------------------------------------------------------------------------
-    def _run(self, fn: Callable[[jax.Array, jax.Array], Any], images: Sequence[PreparedImage],
-             prompt_list: Sequence[prompts.Prompt]) -> list[np.ndarray]:
-        """fn(images [b,S,S,3], enc_tokens [b,L]) over chunks of <= max_batch rows padded to buckets;
-        returns fn's outputs (numpy, leading axis = queries) concatenated over chunks."""
+    def image_features(self, images: Sequence[ImageLike]) -> ImageFeatures:
+        """This model's image features of each image (on the device), for the batched roles' `features=`:
+        computed once, reused by every role call on the same images. Only valid for agents with the
+        same model and weights."""
+        ims = self._images(images)
+        parts = []
+        for start in range(0, len(ims), self.max_batch):
+            chunk = ims[start:start + self.max_batch]
+            n, b = len(chunk), bucket(len(chunk), self.batch_buckets)
+            # padding rows repeat the first image (valid inputs, dropped)
+            pixels = np.stack([chunk[i if i < n else 0].pixels(self.image_size) for i in range(b)])
+            feats = self.role.image_features(self.variables, jnp.asarray(pixels))
+            parts.append(feats if b == n else feats.take(np.arange(n)))
+        return ImageFeatures.concatenate(parts)
+
+    def _run(self, fn: Callable[[ImageFeatures, jax.Array], Any], images: Sequence[PreparedImage],
+             prompt_list: Sequence[prompts.Prompt], features: ImageFeatures | None = None) -> list[np.ndarray]:
+        """fn(image features [b], enc_tokens [b,L]) over chunks of <= max_batch rows padded to buckets;
+        returns fn's outputs (numpy, leading axis = queries) concatenated over chunks. `features`: one
+        row per query (else computed here, per chunk)."""
         enc = [prompts.encode_prompt(self.tokenizer, p, self.max_enc_len) for p in prompt_list]
+        if features is not None and len(features) != len(enc):
+            raise AgentInputError(f"features hold {len(features)} rows for {len(enc)} queries")
         outs: list[list[np.ndarray]] = []
         for start in range(0, len(enc), self.max_batch):
-            ids, imgs = enc[start:start + self.max_batch], images[start:start + self.max_batch]
+            ids = enc[start:start + self.max_batch]
             n, b = len(ids), bucket(len(ids), self.batch_buckets)
             length = bucket(max(map(len, ids)), self.enc_buckets)
             tokens = np.zeros((b, length), np.int32)
-            pixels = np.empty((b, self.image_size, self.image_size, 3), np.float32)
-            for i in range(b):  # padding rows repeat the first query (valid inputs, results dropped)
-                j = i if i < n else 0
-                tokens[i, :len(ids[j])] = ids[j]
-                pixels[i] = imgs[j].pixels(self.image_size)
-            result = fn(jnp.asarray(pixels), jnp.asarray(tokens))
+            # padding rows repeat the first query (valid inputs, results dropped)
+            rows = [start + (i if i < n else 0) for i in range(b)]
+            for i, r in enumerate(rows):
+                tokens[i, :len(enc[r])] = enc[r]
+            if features is None:
+                feats = self.image_features([images[r] for r in rows])
+            elif rows == list(range(len(features))):
+                feats = features
+            else:
+                feats = features.take(rows)
+            result = fn(feats, jnp.asarray(tokens))
             result = result if isinstance(result, tuple) else (result,)
             outs.append([np.asarray(r)[:n] for r in result])
         return [np.concatenate(parts) for parts in zip(*outs, strict=True)]
@@ -348,48 +390,56 @@ class Agent:
         return [tk.box_to_bins(b, im.width, im.height) for im, b in zip(images, boxes, strict=True)]
 
     # -- batched roles ----------------------------------------------------------------------------------
-    def stop_batch(self, images: Sequence[ImageLike], requests: Sequence[str], turns: Sequence[Turns]) -> np.ndarray:
+    # `features`: optional `image_features` of `images` (one row per query), see the module docstring.
+    def stop_batch(self, images: Sequence[ImageLike], requests: Sequence[str], turns: Sequence[Turns], *,
+                   features: ImageFeatures | None = None) -> np.ndarray:
         """p("yes, it is clear") per query: float32 [B]."""
         _same_length(images=images, requests=requests, turns=turns)
         ims = self._images(images)
         fn = lambda i, e: self.role.stop_prob(self.variables, i, e)  # noqa: E731
-        return self._run(fn, ims, self._dialogue_prompts(Task.STOP, requests, turns))[0].astype(np.float32)
+        return self._run(fn, ims, self._dialogue_prompts(Task.STOP, requests, turns),
+                         features)[0].astype(np.float32)
 
-    def ask_batch(self, images: Sequence[ImageLike], requests: Sequence[str], turns: Sequence[Turns]) -> list[str]:
+    def ask_batch(self, images: Sequence[ImageLike], requests: Sequence[str], turns: Sequence[Turns], *,
+                  features: ImageFeatures | None = None) -> list[str]:
         """The Questioner's next question per query."""
         _same_length(images=images, requests=requests, turns=turns)
         ims = self._images(images)
-        return self._decode_text(self._run(self._text_fn, ims, self._dialogue_prompts(Task.QUESTIONER, requests,
-                                                                                      turns))[0])
+        ps = self._dialogue_prompts(Task.QUESTIONER, requests, turns)
+        return self._decode_text(self._run(self._text_fn, ims, ps, features)[0])
 
-    def ground_batch(self, images: Sequence[ImageLike], requests: Sequence[str], turns: Sequence[Turns]) -> np.ndarray:
+    def ground_batch(self, images: Sequence[ImageLike], requests: Sequence[str], turns: Sequence[Turns], *,
+                     features: ImageFeatures | None = None) -> np.ndarray:
         """The Guesser's box per query: float32 [B, 4] pixel xyxy of each ORIGINAL image."""
         _same_length(images=images, requests=requests, turns=turns)
         ims = self._images(images)
         fn = lambda i, e: self.role.generate(self.variables, i, e, kind="box", beam_size=self.beam_size)[0]  # noqa: E731
-        tokens = self._run(fn, ims, self._dialogue_prompts(Task.GUESSER, requests, turns))[0]
+        tokens = self._run(fn, ims, self._dialogue_prompts(Task.GUESSER, requests, turns), features)[0]
         return box_tokens_to_pixels(tokens, np.stack([im.size for im in ims]))
 
     def answer_batch(self, images: Sequence[ImageLike], requests: Sequence[str], turns: Sequence[Turns],
-                     questions: Sequence[str], target_boxes: Sequence[Sequence[float]]) -> list[str]:
+                     questions: Sequence[str], target_boxes: Sequence[Sequence[float]], *,
+                     features: ImageFeatures | None = None) -> list[str]:
         """The Oracle's answer to each pending question, knowing the target box (pixel xyxy)."""
         _same_length(images=images, requests=requests, turns=turns, questions=questions, target_boxes=target_boxes)
         ims = self._images(images)
         extra = {"question": [_text(q, "question") for q in questions],
                  "region_bins": self._region_bins(ims, target_boxes)}
-        return self._decode_text(self._run(self._text_fn, ims, self._dialogue_prompts(Task.ORACLE_ANSWER, requests,
-                                                                                      turns, **extra))[0])
+        ps = self._dialogue_prompts(Task.ORACLE_ANSWER, requests, turns, **extra)
+        return self._decode_text(self._run(self._text_fn, ims, ps, features)[0])
 
-    def request_batch(self, images: Sequence[ImageLike], target_boxes: Sequence[Sequence[float]]) -> list[str]:
+    def request_batch(self, images: Sequence[ImageLike], target_boxes: Sequence[Sequence[float]], *,
+                      features: ImageFeatures | None = None) -> list[str]:
         """The Oracle's initial request for each target box (pixel xyxy)."""
         _same_length(images=images, target_boxes=target_boxes)
         ims = self._images(images)
         ps = [prompts.build_prompt(Task.ORACLE_REQUEST, region_bins=b) for b in self._region_bins(ims, target_boxes)]
-        return self._decode_text(self._run(self._text_fn, ims, ps)[0])
+        return self._decode_text(self._run(self._text_fn, ims, ps, features)[0])
 
-    def caption_batch(self, images: Sequence[ImageLike]) -> list[str]:
+    def caption_batch(self, images: Sequence[ImageLike], *, features: ImageFeatures | None = None) -> list[str]:
         ims = self._images(images)
-        return self._decode_text(self._run(self._text_fn, ims, [prompts.build_prompt(Task.CAPTION)] * len(ims))[0])
+        ps = [prompts.build_prompt(Task.CAPTION)] * len(ims)
+        return self._decode_text(self._run(self._text_fn, ims, ps, features)[0])
 
     def encoder_tokens(self, task: Task | str, request: str = "", turns: Turns = (), *,
                        question: str | None = None, target_box=None, image: ImageLike | None = None) -> np.ndarray:
@@ -428,14 +478,15 @@ class Agent:
 
     def step(self, image: ImageLike, request: str, turns: Turns = ()) -> AgentReply:
         """One interaction step: stop prediction, then a question (not clear and fewer than max_turns
-        questions so far) or the final box."""
+        questions so far) or the final box; both calls share one image-feature computation."""
         t0 = time.perf_counter()
         image, turns = prepare_image(image), _turns(turns)
-        clear, p_yes = self.stop(image, request, turns)
-        if clear or len(turns) >= self.max_turns:
-            box = self.ground(image, request, turns)
+        query, feats = ([image], [request], [turns]), self.image_features([image])
+        p_yes = float(self.stop_batch(*query, features=feats)[0])
+        if p_yes >= self.stop_threshold or len(turns) >= self.max_turns:
+            box = self.ground_batch(*query, features=feats)[0]
             return AgentReply("box", None, box, p_yes, time.perf_counter() - t0, turns)
-        question = self.ask(image, request, turns)
+        question = self.ask_batch(*query, features=feats)[0]
         return AgentReply("question", question, None, p_yes, time.perf_counter() - t0, turns)
 
     def correct(self, image: ImageLike, request: str, turns: Turns, previous_box, user_text: str) -> AgentReply:

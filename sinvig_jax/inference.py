@@ -9,13 +9,20 @@ Guesser metric) calls these; each is jitted once per input shape and decoding op
   comparing only the 'yes' and 'no' logits.
 - `sequence_logprob(...)`: length-normalised log-likelihood of given target sequences (multi-choice
   ranking in evaluation).
+
+`images` is either pixels (float32 [B, S, S, 3]) or the `ImageFeatures` of `image_features(variables,
+pixels)`: the ResNet half of the encoder, computed once per image and reused by every role call on it
+(a self-play game asks four roles about one image every turn). Both give the same outputs; each form
+compiles separately.
 """
 
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from typing import Any
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,6 +36,29 @@ def _params(variables: dict) -> Any:
     return variables["params"]
 
 
+@flax.struct.dataclass
+class ImageFeatures:
+    """ResNet features [B, h, w, C] of a batch of images under one model's weights, on the device.
+
+    Pass it in place of the pixels to any RoleModel call; only valid with the weights it was computed
+    with. `take` selects rows on the device (the images of the games still running)."""
+
+    feats: jax.Array
+
+    def __len__(self) -> int:
+        return self.feats.shape[0]
+
+    def take(self, rows: Sequence[int] | np.ndarray) -> ImageFeatures:
+        return ImageFeatures(self.feats[jnp.asarray(np.asarray(rows, np.int32))])
+
+    @staticmethod
+    def concatenate(parts: Sequence[ImageFeatures]) -> ImageFeatures:
+        return parts[0] if len(parts) == 1 else ImageFeatures(jnp.concatenate([p.feats for p in parts]))
+
+
+Images = jax.Array | ImageFeatures  # pixels float32 [B, S, S, 3] in [-1, 1], or their features
+
+
 class RoleModel:
     """Jitted, batched role calls for one model definition (weights are passed per call)."""
 
@@ -40,17 +70,28 @@ class RoleModel:
         self.text_vocab_size = text_vocab_size
 
     @functools.partial(jax.jit, static_argnums=0)
-    def encode(self, variables, images, enc_tokens):
+    def image_features(self, variables, images: jax.Array) -> ImageFeatures:
+        """The ResNet half of `encode` (inference mode, as in `encode`: BatchNorm uses its running stats)."""
+        return ImageFeatures(self.model.apply(variables, images, train=False, method=self.model.image_features))
+
+    def _encode(self, variables, images: Images, enc_tokens):
+        if isinstance(images, ImageFeatures):
+            return self.model.apply(variables, images.feats, enc_tokens, train=False,
+                                    method=self.model.encode_features)
         return self.model.apply(variables, images, enc_tokens, train=False, method=self.model.encode)
 
+    @functools.partial(jax.jit, static_argnums=0)
+    def encode(self, variables, images: Images, enc_tokens):
+        return self._encode(variables, images, enc_tokens)
+
     @functools.partial(jax.jit, static_argnums=0, static_argnames=("kind", "beam_size", "max_len", "length_penalty"))
-    def generate(self, variables, images, enc_tokens, *, kind: str = "text", beam_size: int = 1,
+    def generate(self, variables, images: Images, enc_tokens, *, kind: str = "text", beam_size: int = 1,
                  max_len: int = 24, length_penalty: float = 0.6):
         if kind not in ("text", "box"):
             raise ValueError(f"kind must be 'text' or 'box', got {kind!r}")
         if kind == "box":
             max_len = decoding.BOX_LEN + 1
-        enc_out, enc_mask = self.model.apply(variables, images, enc_tokens, train=False, method=self.model.encode)
+        enc_out, enc_mask = self._encode(variables, images, enc_tokens)
         params = _params(variables)
         # The cache needs room for BOS plus max_len outputs.
         cache = init_cache(self.model, params, enc_out, enc_mask, max_dec_len=max_len + 1)
@@ -58,7 +99,7 @@ class RoleModel:
         mask = decoding.box_constraint() if kind == "box" else decoding.text_constraint()
         if kind == "text" and self.text_vocab_size is not None:
             mask = decoding.compose_constraints(mask, _ids_below(self.text_vocab_size))
-        batch = images.shape[0]
+        batch = enc_tokens.shape[0]
         if beam_size == 1:
             out = decoding.greedy(fn, cache, batch_size=batch, max_len=max_len, logit_mask_fn=mask)
             return out.tokens, out.logprobs / jnp.maximum(out.lengths, 1)
@@ -67,22 +108,26 @@ class RoleModel:
         return tokens[:, 0], scores[:, 0]
 
     @functools.partial(jax.jit, static_argnums=0)
-    def first_logits(self, variables, images, enc_tokens):
+    def first_logits(self, variables, images: Images, enc_tokens):
         """Decoder logits at the first position (after BOS): [B, V]."""
-        bos = jnp.full((images.shape[0], 1), tk.BOS_ID, jnp.int32)
-        logits = self.model.apply(variables, images, enc_tokens, bos, train=False)
-        return logits[:, 0]
+        bos = jnp.full((enc_tokens.shape[0], 1), tk.BOS_ID, jnp.int32)
+        return self._decode(variables, images, enc_tokens, bos)[:, 0]
 
-    def stop_prob(self, variables, images, enc_tokens) -> jax.Array:
+    def _decode(self, variables, images: Images, enc_tokens, dec_inputs):
+        """The full forward pass (teacher forcing): float32 logits [B, T, V]."""
+        enc_out, enc_mask = self._encode(variables, images, enc_tokens)
+        return self.model.apply(variables, dec_inputs, enc_out, enc_mask, train=False, method=self.model.decode)
+
+    def stop_prob(self, variables, images: Images, enc_tokens) -> jax.Array:
         if self.yes_id is None:
             raise ValueError("RoleModel needs yes_id/no_id for the stop predictor")
         logits = self.first_logits(variables, images, enc_tokens)
         return decoding.yes_no_decision(logits, self.yes_id, self.no_id)[1]
 
     @functools.partial(jax.jit, static_argnums=0)
-    def sequence_logprob(self, variables, images, enc_tokens, dec_inputs, dec_targets):
+    def sequence_logprob(self, variables, images: Images, enc_tokens, dec_inputs, dec_targets):
         """Length-normalised log p(dec_targets | inputs) per row: float32 [B]."""
-        logits = self.model.apply(variables, images, enc_tokens, dec_inputs, train=False)
+        logits = self._decode(variables, images, enc_tokens, dec_inputs)
         logp = jax.nn.log_softmax(logits.astype(jnp.float32), -1)
         tok = jnp.take_along_axis(logp, dec_targets[..., None], -1)[..., 0]
         w = (dec_targets > 0).astype(jnp.float32)

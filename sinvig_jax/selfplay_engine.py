@@ -15,9 +15,14 @@ is still unsure after `max_turns` answers) and, once all games ended, the Guesse
 in one batched call.
 
 Batching: each turn makes one batched call per role (stop, ask, answer) over the games still running,
-however many there are; the agents split a call into chunks of `max_batch` rows and pad each chunk
-to a power-of-two bucket, so jit compiles a bounded set of shapes. No Python loop runs per game
-around a model call (the per-game work is prompt building and tokenisation).
+however many there are; the agents split a call into chunks of `max_batch` rows, pad each chunk to a
+power-of-two bucket and its encoder text to a length bucket, so jit compiles a bounded set of shapes.
+No Python loop runs per game around a model call (the per-game work is prompt building and
+tokenisation). The image half of the encoder (ResNet) runs once per game and model: each agent's
+`image_features` of all games are computed at its first call and stay on the device, and every later
+call passes the rows of the games still running (`ImageFeatures.take`), so a turn re-encodes only text.
+They are held for the whole `play` call (sinvig_huge: 32x32x1024 bfloat16, 2 MiB per game and model), so
+play long game lists in slices of a few hundred games.
 
 `answer_fn(game_indices, questions) -> answers`: indices into the `games` list given to `play`, one
 question per index; it must return one answer per question (e.g. a tabletop SimulatedUser per game:
@@ -34,6 +39,7 @@ import numpy as np
 
 from sinvig_jax import tokenizer as tk
 from sinvig_jax.agent import EMPTY_UTTERANCE, Agent, AgentInputError, ImageLike, PreparedImage, prepare_image
+from sinvig_jax.inference import ImageFeatures
 from sinvig_jax.metrics import box_iou
 
 AnswerFn = Callable[[list[int], list[str]], Sequence[str]]
@@ -125,12 +131,21 @@ class SelfPlayEngine:
         images: list[PreparedImage] = [prepare_image(g.image) for g in games]
         targets = [tk.check_box(g.target_box, im.width, im.height).astype(np.float32)
                    for g, im in zip(games, images, strict=True)]  # BoxError for a target outside its image
+        all_feats: dict[int, ImageFeatures] = {}  # id(agent) -> its features of every game's image
+
+        def feats(agent: Agent, rows: Sequence[int]) -> ImageFeatures:
+            """`agent`'s image features of the games `rows` (all games' computed once, at its first call)."""
+            if id(agent) not in all_feats:
+                all_feats[id(agent)] = agent.image_features(images)
+            f = all_feats[id(agent)]
+            return f if list(rows) == list(range(n)) else f.take(rows)
 
         # -- requests: given, or stated by the Oracle (one batched call) ------------------------------------
         requests = [g.request for g in games]
         missing = [i for i, r in enumerate(requests) if not r]
         if missing:
-            stated = self.oracle.request_batch([images[i] for i in missing], [targets[i] for i in missing])
+            stated = self.oracle.request_batch([images[i] for i in missing], [targets[i] for i in missing],
+                                               features=feats(self.oracle, missing))
             for i, r in zip(missing, stated, strict=True):
                 requests[i] = r
         turns: list[list[tuple[str, str]]] = [[] for _ in range(n)]
@@ -144,7 +159,7 @@ class SelfPlayEngine:
                 break
             if turn > 0 or self.stop_before_first:
                 p = self.stopper.stop_batch([images[i] for i in running], [requests[i] for i in running],
-                                            [turns[i] for i in running])
+                                            [turns[i] for i in running], features=feats(self.stopper, running))
                 still = []
                 for i, pi in zip(running, p, strict=True):
                     stop_probs[i].append(float(pi))
@@ -162,19 +177,21 @@ class SelfPlayEngine:
             def sub(xs, running=running):
                 return [xs[i] for i in running]
 
-            questions = self.questioner.ask_batch(sub(images), sub(requests), sub(turns))
+            questions = self.questioner.ask_batch(sub(images), sub(requests), sub(turns),
+                                                  features=feats(self.questioner, running))
             if answer_fn is not None:
                 answers = list(answer_fn(list(running), list(questions)))
                 if len(answers) != len(running):
                     raise ValueError(f"answer_fn returned {len(answers)} answers for {len(running)} questions")
                 answers = [" ".join(str(a).split()) or EMPTY_UTTERANCE for a in answers]
             else:
-                answers = self.oracle.answer_batch(sub(images), sub(requests), sub(turns), questions, sub(targets))
+                answers = self.oracle.answer_batch(sub(images), sub(requests), sub(turns), questions, sub(targets),
+                                                   features=feats(self.oracle, running))
             for i, q, a in zip(running, questions, answers, strict=True):
                 turns[i].append((q, a))
 
         # -- the Guesser's final box for every game (one batched call) ----------------------------------
-        boxes = self.guesser.ground_batch(images, requests, turns)
+        boxes = self.guesser.ground_batch(images, requests, turns, features=feats(self.guesser, range(n)))
         ious = box_iou(boxes, np.stack(targets))
         return [GameResult(image_id=g.image_id, target_index=int(g.target_index), width=images[i].width,
                            height=images[i].height, target_box=targets[i], request=requests[i],

@@ -1,6 +1,7 @@
-"""The interactive agent on a tiny random model: cached decoding equals full forward passes, the step
-obeys the stop decision, boxes come back in pixels of the original (non-square) image, online
-correction changes the Guesser's context, inputs are validated, and the chat CLI runs on a script."""
+"""The interactive agent on a tiny random model: cached decoding equals full forward passes, reused
+image features and bucketed encoder padding give the same outputs as the plain path, the step obeys
+the stop decision, boxes come back in pixels of the original (non-square) image, online correction
+changes the Guesser's context, inputs are validated, and the chat CLI runs on a script."""
 
 import io
 import os
@@ -17,10 +18,12 @@ from sinvig_jax import agent as agent_lib
 from sinvig_jax import tokenizer as tk
 from sinvig_jax.agent import Agent, AgentInputError
 from sinvig_jax.checkpoint import CheckpointNotFoundError
+from sinvig_jax.inference import ImageFeatures, RoleModel
 from sinvig_jax.prompts import Task
 
 REQUEST = "give me the red cup"
 OPTIONS = {"max_batch": 8, "enc_buckets": (96,)}  # one text length: fewer shapes to compile
+BUCKETED = {"max_batch": 8, "enc_buckets": (64, 96)}  # the test prompts (31-71 tokens) use both
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -59,18 +62,86 @@ def _uncached_greedy(agent, images, enc, max_len, kind):
     return np.stack(out, 1)
 
 
-def test_cached_decoding_equals_uncached(agent):
+def _two_queries(agent, task=Task.QUESTIONER):
+    """Pixels [2, 16, 16, 3] and encoder tokens [2, 96] (the agent's one text bucket) of two dialogues."""
     images = jnp.asarray(np.stack([agent_lib.prepare_image(noise_image(30, 20, s)).pixels(16) for s in (1, 2)]))
     enc = np.zeros((2, 96), np.int32)
     for i, turns in enumerate([(), [("which one", "the left one")]]):
-        ids = agent.encoder_tokens(Task.QUESTIONER, REQUEST, turns)
+        ids = agent.encoder_tokens(task, REQUEST, turns)
         enc[i, :len(ids)] = ids
-    enc = jnp.asarray(enc)
+    return images, jnp.asarray(enc)
+
+
+def test_cached_decoding_equals_uncached(agent):
+    images, enc = _two_queries(agent)
     # The agent's own decode options (max_len 6 for text; a box is always 4 bins + EOS): shared compiles.
     for kind, max_len in (("text", agent.max_text_len), ("box", 5)):
         opts = {"max_len": max_len, "beam_size": 1} if kind == "text" else {"beam_size": 1}
         tokens, _ = agent.role.generate(agent.variables, images, enc, kind=kind, **opts)
         np.testing.assert_array_equal(np.asarray(tokens), _uncached_greedy(agent, images, enc, max_len, kind))
+
+
+def test_image_features_reuse_equals_pixels(agent):
+    """Every role call on precomputed ImageFeatures gives what the same call on the pixels gives (the
+    features are the first half of `encode`, so the ResNet can run once per image)."""
+    role, v = agent.role, agent.variables
+    images, enc = _two_queries(agent)
+    feats = role.image_features(v, images)
+    assert isinstance(feats, ImageFeatures) and len(feats) == 2 and feats.feats.shape[:3] == (2, 2, 2)
+    # The agent's decode options, as in test_cached_decoding_equals_uncached (shared compiles).
+    for kind, opts in (("text", {"max_len": agent.max_text_len}), ("box", {})):
+        want, got = (role.generate(v, x, enc, kind=kind, beam_size=1, **opts) for x in (images, feats))
+        np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(want[0]))
+        np.testing.assert_allclose(np.asarray(got[1]), np.asarray(want[1]), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(role.stop_prob(v, feats, enc)), np.asarray(role.stop_prob(v, images, enc)),
+                               rtol=1e-6)
+    # Rows taken on the device are the features of those images; the agent's own features agree.
+    np.testing.assert_array_equal(np.asarray(feats.take([1, 0, 1]).feats), np.asarray(feats.feats)[[1, 0, 1]])
+    ims = [agent_lib.prepare_image(noise_image(30, 20, s)) for s in (1, 2)]
+    np.testing.assert_allclose(np.asarray(agent.image_features(ims).feats), np.asarray(feats.feats), rtol=1e-6,
+                               atol=1e-6)
+
+
+def test_image_features_of_a_batchnorm_model_use_running_stats(tiny_inference):
+    """norm='batch': features must be computed in inference mode, exactly as `encode` does."""
+    from sinvig_jax.models import build_model, init_variables
+
+    config, _ = tiny_inference
+    cfg = config.model.copy_and_resolve_references()
+    cfg.norm = "batch"
+    model = build_model(cfg)
+    role = RoleModel(model)
+    images = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (2, 16, 16, 3)).astype(np.float32))
+    enc = jnp.asarray(np.array([[tk.BOS_ID, 40, 41, 42, 0, 0, 0, 0]] * 2, np.int32))
+
+    @jax.jit  # one compile for all of it
+    def run(key):
+        v = init_variables(model, key)
+        # Running statistics far from these images' batch statistics, so train-mode features would differ.
+        v = {**v, "batch_stats": jax.tree.map(lambda x: x + 0.5, v["batch_stats"])}
+        feats = role.image_features(v, images)
+        train_feats = model.apply(v, images, train=True, method=model.image_features, mutable=["batch_stats"])[0]
+        return role.encode(v, images, enc)[0], role.encode(v, feats, enc)[0], feats.feats, train_feats
+
+    want, got, feats, train_feats = map(np.asarray, run(jax.random.key(0)))
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+    assert np.abs(train_feats - feats).max() > 1e-3
+
+
+def test_bucketed_encoder_padding_equals_full_padding(tiny_checkpoint, agent):
+    """Length buckets pad short prompts to less than max_enc_text_len; outputs are the same as with
+    every prompt padded to 96 (the pads are masked out of every attention)."""
+    assert Agent.load(tiny_checkpoint).enc_buckets == (16, 24, 32, 48, 64, 96)  # the default
+    bucketed = Agent.load(tiny_checkpoint, **BUCKETED)
+    imgs = [noise_image(40, 24, 1), noise_image(24, 40, 2)]
+    turns = [(), [("is it the red one?", "no, the blue one")]]
+    lengths = [len(agent.encoder_tokens(Task.STOP, REQUEST, t)) for t in turns]
+    assert agent_lib.bucket(max(lengths), bucketed.enc_buckets) < 96  # a shorter shape really is used
+    feats = bucketed.image_features(imgs)
+    args = (imgs, [REQUEST] * 2, turns)
+    np.testing.assert_allclose(bucketed.stop_batch(*args, features=feats), agent.stop_batch(*args), rtol=1e-5)
+    assert bucketed.ask_batch(*args, features=feats) == agent.ask_batch(*args)
+    np.testing.assert_array_equal(bucketed.ground_batch(*args, features=feats), agent.ground_batch(*args))
 
 
 def test_step_obeys_the_stop_decision(tiny_checkpoint, agent):
@@ -94,7 +165,8 @@ def test_step_obeys_the_stop_decision(tiny_checkpoint, agent):
 def test_step_uses_the_threshold_on_p_yes(agent, monkeypatch):
     img = noise_image(40, 24)
     for p, kind in ((0.7, "box"), (0.3, "question")):
-        monkeypatch.setattr(agent, "stop_batch", lambda ims, rs, ts, p=p: np.full(len(ims), p, np.float32))
+        monkeypatch.setattr(agent, "stop_batch", lambda ims, rs, ts, features=None, p=p: np.full(len(ims), p,
+                                                                                                  np.float32))
         reply = agent.step(img, REQUEST)
         assert (reply.kind, reply.p_yes) == (kind, pytest.approx(p))
 
@@ -195,6 +267,9 @@ def test_load_errors(tiny_checkpoint, tmp_path, tokenizer):
 def test_buckets():
     assert agent_lib.power_of_two_buckets(64) == (1, 2, 4, 8, 16, 32, 64)
     assert agent_lib.power_of_two_buckets(96, 32) == (32, 64, 96)
+    assert agent_lib.length_buckets(96) == (16, 24, 32, 48, 64, 96)
+    assert agent_lib.length_buckets(512) == (16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512)
+    assert agent_lib.length_buckets(20) == (16, 20) and agent_lib.length_buckets(10) == (10,)
     assert [agent_lib.bucket(n, (1, 2, 4, 8)) for n in (1, 3, 5, 8)] == [1, 4, 8, 8]
 
 

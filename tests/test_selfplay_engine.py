@@ -1,19 +1,23 @@
-"""The batched self-play engine on tiny random models: batched games equal games played alone, the
-turn cap and stop threshold, one batched model call per role per turn whatever N, the external
-answerer, and per-role checkpoints wired to the right roles."""
+"""The batched self-play engine on tiny random models: batched games equal games played alone (also
+with bucketed encoder padding), the turn cap and stop threshold, one batched model call per role per
+turn whatever N and one image-feature call per game list, the external answerer, and per-role
+checkpoints wired to the right roles."""
 
 import io
 import json
 import types
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from PIL import Image
 
 from sinvig_jax.agent import Agent, prepare_image
+from sinvig_jax.inference import ImageFeatures
 from sinvig_jax.selfplay_engine import GameSpec, SelfPlayEngine, answerer_from_users, games_from_records, summarize
 
 OPTIONS = {"max_batch": 8, "enc_buckets": (96,)}  # as tests/test_agent.py: shapes shared with it
+BUCKETED = {"max_batch": 8, "enc_buckets": (64, 96)}  # as tests/test_agent.py
 SIZES = [(40, 24), (24, 40), (32, 32), (50, 20)]
 
 
@@ -43,15 +47,19 @@ class StopAfter:
         self.turns_by_image = {id(g.image): k for g, k in zip(games, stop_turns, strict=True)}
         self.calls = []
 
-    def stop_batch(self, images, requests, turns):
+    def image_features(self, images):
+        return ImageFeatures(jnp.zeros((len(images), 1)))
+
+    def stop_batch(self, images, requests, turns, features=None):
+        assert len(features) == len(images)
         self.calls.append(len(images))
         done = [len(t) >= self.turns_by_image[id(im)] for im, t in zip(images, turns, strict=True)]
         return np.asarray(done, np.float32)
 
 
-def _same(r1, r2):
-    assert (r1.request, r1.turns, r1.num_turns, r1.stopped_by, r1.stop_probs) == \
-        (r2.request, r2.turns, r2.num_turns, r2.stopped_by, r2.stop_probs)
+def _same(r1, r2, rtol=0.0):
+    assert (r1.request, r1.turns, r1.num_turns, r1.stopped_by) == (r2.request, r2.turns, r2.num_turns, r2.stopped_by)
+    np.testing.assert_allclose(r1.stop_probs, r2.stop_probs, rtol=rtol)
     np.testing.assert_array_equal(r1.box, r2.box)
 
 
@@ -76,6 +84,21 @@ def test_batched_games_equal_games_played_alone(agents):
     assert summarize(together)["mean_turns"] == pytest.approx(1.25)
 
 
+def test_bucketed_padding_batched_equals_alone(tiny_checkpoint, monkeypatch):
+    """Length buckets: a batch pads to its longest prompt, a game alone to its own, so shapes differ;
+    the games still play the same (bucketed vs full padding: tests/test_agent.py)."""
+    bucketed = Agent.load(tiny_checkpoint, **BUCKETED)
+    games = make_games()[:2]
+    lengths = set()
+    orig = bucketed.role.generate
+    monkeypatch.setattr(bucketed.role, "generate", lambda v, i, e, **kw: lengths.add(e.shape[1]) or orig(v, i, e, **kw))
+    engine = SelfPlayEngine(bucketed, stop_threshold=1.01, max_turns=1)
+    together = engine.play(games)
+    for g, r in zip(games, together, strict=True):
+        _same(engine.play([g])[0], r, rtol=1e-5)  # p_yes up to float32 summation order over the padded length
+    assert lengths == {64, 96}
+
+
 def test_turn_cap_and_stop_threshold(agents):
     a, _ = agents
     games = make_games()
@@ -92,12 +115,16 @@ def test_turn_cap_and_stop_threshold(agents):
 
 
 def _count(monkeypatch, role):
-    calls = {"generate": [], "stop_prob": []}
+    calls = {"generate": [], "stop_prob": [], "image_features": []}
     for name in calls:
         orig = getattr(role, name)
 
         def wrapped(variables, images, *args, _orig=orig, _name=name, **kw):
-            calls[_name].append(images.shape[0])
+            if _name == "image_features":
+                calls[_name].append(images.shape[0])
+            else:  # every role call gets features, never pixels
+                assert isinstance(images, ImageFeatures) and len(images) == args[0].shape[0]
+                calls[_name].append(len(images))
             return _orig(variables, images, *args, **kw)
 
         monkeypatch.setattr(role, name, wrapped)
@@ -112,9 +139,10 @@ def test_model_calls_are_batched(agents, monkeypatch):
         calls = _count(monkeypatch, a.role)
         engine.play(make_games(requests=[None] * 4)[:n])
         counts[n] = {k: len(v) for k, v in calls.items()}
-        # request + (question + answer) per turn + the final boxes; a stop check before each question + at the cap
-        assert counts[n] == {"generate": 1 + 2 * 2 + 1, "stop_prob": 3}
-        assert set(calls["generate"]) == {n}  # every call carries all the games
+        # request + (question + answer) per turn + the final boxes; a stop check before each question + at the
+        # cap; the ResNet runs once, on every game's image (the batch bucket of n)
+        assert counts[n] == {"generate": 1 + 2 * 2 + 1, "stop_prob": 3, "image_features": 1}
+        assert set(calls["generate"]) == {n} and calls["image_features"] == [n]  # every call carries all games
         monkeypatch.undo()
 
 

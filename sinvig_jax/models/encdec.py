@@ -258,6 +258,16 @@ class EncoderDecoder(nn.Module):
         feats = self.resnet(images, train=train)
         return self.encoder(feats, enc_tokens, train=train)
 
+    # `encode` in two halves, so the ResNet runs once per image however many prompts reuse it.
+    def image_features(self, images: jnp.ndarray, *, train: bool = False) -> jnp.ndarray:
+        """images float32 [B,H,W,3] in [-1,1] -> ResNet features [B,h,w,C] (the first half of `encode`)."""
+        return self.resnet(images, train=train)
+
+    def encode_features(self, feats: jnp.ndarray, enc_tokens: jnp.ndarray, *, train: bool = False
+                        ) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """`encode` from precomputed `image_features`: (enc_out, enc_mask)."""
+        return self.encoder(feats, enc_tokens, train=train)
+
     def decode(self, dec_inputs: jnp.ndarray, enc_out: jnp.ndarray | None,
                enc_mask: jnp.ndarray | None, *, train: bool = False, decode: bool = False
                ) -> jnp.ndarray:
