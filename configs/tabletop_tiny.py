@@ -21,16 +21,20 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # Trained from scratch (no pretrained location embeddings as in OFA): smooth location-token init
     # and Gaussian soft targets over neighbouring bins (train.bin_label_sigma, in bins).
     c.model.smooth_bin_init = True
+    c.model.image_pos = "bins"  # image grid positions start as the location tokens of the cell centres
 
     c.tokenizer.path = "data/tabletop/tokenizer.model"
     c.tokenizer.vocab_size = 1536
 
     c.data.dir = "data/tabletop"
-    c.data.mixture = {"train": 1.0}
+    # R0 data: the dialogues plus the world's referring set (its RefCOCO), the latter for grounding only.
+    c.data.mixture = {"train": 1.0, "refer": 1.0}
+    c.data.source_tasks = {"refer": {"guesser": 1.0, "detection": 1.0}}
     c.data.val = "val"
     c.data.batch_size = 32
     c.data.num_workers = 1  # decode/tokenise in a grain worker, off the trainer's process
     c.data.tasks.guesser = 2.0  # grounding is the slowest skill to learn from scratch
+    c.data.tasks.detection = 1.0  # every object's box: dense grounding supervision (OFA pre-training task)
 
     c.optim.lr = 1e-3
     c.optim.schedule = "cosine"
