@@ -16,8 +16,9 @@ Huge vs OFA-huge's published ~930M (measured `--variant huge`: 909.4M total, -2.
 - embeddings 78.6M: token table 59520 x 1280 = 76.2M (OFA's 59457 rounded up) + image projection
   1.3M + absolute position tables 1.1M; OFA additionally has two position q/k projections per stack
   (encoder and decoder, 4 x 1280^2 = 6.6M) that turn positions into attention biases, and
-  larger position tables (1026 text + 1765 image bucket rows) and per-layer relative bias tables
-  (~0.5M). Our added-position scheme (see models/layers.py) drops those ~7.5M;
+  larger position tables (1026 text + 1765 image bucket rows). Our added-position scheme (see
+  models/layers.py) has neither; its optional OFA relative-bias tables (`model.rel_pos_bias=True`,
+  per layer, per head) add 1.82M (911.19M total);
 - encoder 472.6M (24 layers) and decoder 315.1M (12 layers): same layer shapes as OFA with
   NormFormer.
 Huge FLOPs (measured, 512 px, 512 encoder text + 256 decoder tokens): forward 2195 GFLOP,
