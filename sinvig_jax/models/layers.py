@@ -5,7 +5,7 @@ projected through extra q/k matrices into a bias shared by all layers, PLUS per-
 bias tables. Here the absolute part is simplified: learned absolute positions are ADDED to the
 embeddings (1-D for text, row + column for the image grid; see `encdec.py`), ~5M fewer parameters
 at huge scale (OFA's position q/k projections). The relative part is OFA's, behind the config
-switch `rel_pos_bias` (default off, so the two schemes can be measured against each other):
+switch `rel_pos_bias` (default off: on the tabletop R0 the two measured equal, BENCHMARKS.md):
 - every encoder layer has two zero-initialised tables (as OFA): `text_rel_pos` [2*256-1, H]
   indexed by the signed text distance (query - key) in OFA's log buckets (`text_rel_buckets`:
   exact up to +-128, log-spaced up to +-1023, clamped beyond; token_bucket_size 256), and
