@@ -129,28 +129,35 @@ def test_padding_invariance(tiny, batch):
     assert max_diff(forward(variables, images, filled, dec), logits) > 1e-3
 
 
+def cached_decode(model, params, batch, cache_len):
+    """Teacher-forced one-token-at-a-time decoding of batch's decoder inputs with the KV cache:
+    (logits [B, cache_len, V], final cache)."""
+    images, enc, dec = batch
+
+    @jax.jit
+    def prefill(params):
+        enc_out, enc_mask = model.apply({"params": params}, images, enc, method=model.encode)
+        return init_cache(model, params, enc_out, enc_mask, cache_len)
+
+    cache = prefill(params)
+    step_fn = jax.jit(make_tokens_to_logits(model, params))
+    steps = []
+    for i in range(cache_len):
+        step_logits, cache = step_fn(dec[:, i : i + 1], cache, i)
+        steps.append(step_logits)
+    return jnp.stack(steps, axis=1), cache
+
+
 @pytest.mark.parametrize("scan", [False, True])
 def test_cached_decoding_matches_full_forward(tiny, batch, scan):
     model, variables, _, logits = tiny
     params = variables["params"]
     if scan:
         model, params = build_model(tiny_config(scan=True)), stack_layer_params(params)
-    images, enc, dec = batch
-
-    @jax.jit
-    def prefill(params):
-        enc_out, enc_mask = model.apply({"params": params}, images, enc, method=model.encode)
-        return init_cache(model, params, enc_out, enc_mask, DEC_LEN)
-
-    cache = prefill(params)
+    step_logits, cache = cached_decode(model, params, batch, DEC_LEN)
     for leaf in jax.tree.leaves(cache):  # batch first everywhere except the position scalar
         assert leaf.ndim == 0 or leaf.shape[0] == B
-    step_fn = jax.jit(make_tokens_to_logits(model, params))
-    steps = []
-    for i in range(DEC_LEN):
-        step_logits, cache = step_fn(dec[:, i : i + 1], cache, i)
-        steps.append(step_logits)
-    diff = max_diff(jnp.stack(steps, axis=1), logits)
+    diff = max_diff(step_logits, logits)
     assert diff < 1e-4, f"cached vs full decoding max abs diff {diff}"  # measured ~2e-6
     assert int(cache["decoder"]["position"]) == DEC_LEN
 
@@ -306,20 +313,8 @@ def test_rel_pos_bias_causal_and_padding_invariant(tiny_rel, batch):
 @pytest.mark.parametrize("cache_len", [DEC_LEN, DEC_LEN - 3])  # shorter cache: bias columns cut
 def test_rel_pos_bias_cached_decoding_matches_full_forward(tiny_rel, batch, cache_len):
     model, _, params, _, logits = tiny_rel
-    images, enc, dec = batch
-
-    @jax.jit
-    def prefill(params):
-        enc_out, enc_mask = model.apply({"params": params}, images, enc, method=model.encode)
-        return init_cache(model, params, enc_out, enc_mask, cache_len)
-
-    cache = prefill(params)
-    step_fn = jax.jit(make_tokens_to_logits(model, params))
-    steps = []
-    for i in range(cache_len):
-        step_logits, cache = step_fn(dec[:, i : i + 1], cache, i)
-        steps.append(step_logits)
-    diff = max_diff(jnp.stack(steps, axis=1), logits[:, :cache_len])
+    step_logits, _ = cached_decode(model, params, batch, cache_len)
+    diff = max_diff(step_logits, logits[:, :cache_len])
     assert diff < 1e-5, f"cached vs full decoding max abs diff {diff}"  # measured ~1e-6
 
 
