@@ -334,7 +334,7 @@ class Agent:
             # padding rows repeat the first image (valid inputs, dropped)
             pixels = np.stack([chunk[i if i < n else 0].pixels(self.image_size) for i in range(b)])
             feats = self.role.image_features(self.variables, jnp.asarray(pixels))
-            parts.append(feats if b == n else feats.take(np.arange(n)))
+            parts.append(feats.take(np.arange(n)))
         return ImageFeatures.concatenate(parts)
 
     def _run(self, fn: Callable[[ImageFeatures, jax.Array], Any], images: Sequence[PreparedImage],
@@ -355,12 +355,7 @@ class Agent:
             rows = [start + (i if i < n else 0) for i in range(b)]
             for i, r in enumerate(rows):
                 tokens[i, :len(enc[r])] = enc[r]
-            if features is None:
-                feats = self.image_features([images[r] for r in rows])
-            elif rows == list(range(len(features))):
-                feats = features
-            else:
-                feats = features.take(rows)
+            feats = self.image_features([images[r] for r in rows]) if features is None else features.take(rows)
             result = fn(feats, jnp.asarray(tokens))
             result = result if isinstance(result, tuple) else (result,)
             outs.append([np.asarray(r)[:n] for r in result])

@@ -49,7 +49,11 @@ class ImageFeatures:
         return self.feats.shape[0]
 
     def take(self, rows: Sequence[int] | np.ndarray) -> ImageFeatures:
-        return ImageFeatures(self.feats[jnp.asarray(np.asarray(rows, np.int32))])
+        """The features of `rows` (any order, repeats allowed); all rows in order is `self`, no copy."""
+        rows = np.asarray(rows, np.int32)
+        if len(rows) == len(self) and np.array_equal(rows, np.arange(len(self))):
+            return self
+        return ImageFeatures(self.feats[jnp.asarray(rows)])
 
     @staticmethod
     def concatenate(parts: Sequence[ImageFeatures]) -> ImageFeatures:

@@ -134,12 +134,16 @@ def _shapes(config) -> tuple[int, int, int]:
     return int(m.image_size), int(m.max_enc_text_len), int(m.max_dec_len)
 
 
+def _source_tasks(config) -> dict[str, Any]:
+    return dict(config.data.get("source_tasks", None) or {})
+
+
 def task_weights(config, source: str | None = None) -> dict[Task, float]:
     """Enabled tasks with their weights (unknown names raise ValueError): `config.data.tasks`, or for
     a mixture `source` listed in `config.data.source_tasks` that source's own task weights (e.g. a
     referring-expression set used for grounding only)."""
     where, tasks = "config.data.tasks", config.data.tasks
-    per_source = dict(config.data.get("source_tasks", None) or {})
+    per_source = _source_tasks(config)
     if source is not None and source in per_source:
         where, tasks = f"config.data.source_tasks.{source}", per_source[source]
     out = {}
@@ -376,7 +380,7 @@ class _ToExample:
         self.names = list(names)
         self.sources = [grain.sources.ArrayRecordDataSource([p]) for p in paths]
         self.tok, self.config, self.seed = tok, config, int(seed)
-        unknown = set(dict(config.data.get("source_tasks", None) or {})) - set(self.names)
+        unknown = set(_source_tasks(config)) - set(self.names)
         if unknown:
             raise ValueError(f"config.data.source_tasks names {sorted(unknown)}, which are not mixture "
                              f"sources {self.names}")

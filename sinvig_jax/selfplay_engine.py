@@ -137,8 +137,7 @@ class SelfPlayEngine:
             """`agent`'s image features of the games `rows` (all games' computed once, at its first call)."""
             if id(agent) not in all_feats:
                 all_feats[id(agent)] = agent.image_features(images)
-            f = all_feats[id(agent)]
-            return f if list(rows) == list(range(n)) else f.take(rows)
+            return all_feats[id(agent)].take(rows)
 
         # -- requests: given, or stated by the Oracle (one batched call) ------------------------------------
         requests = [g.request for g in games]
