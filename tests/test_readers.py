@@ -74,6 +74,23 @@ def test_invig_tio_rows(tmp_path, imgs):
     assert "invig:invig.9" in stats.examples["missing_image"][0]
 
 
+def test_invig_parquet_rows_with_embedded_image(tmp_path, imgs):
+    """The Hugging Face export (`jxu124/invig` parquet): TiO rows with the image bytes inside the row."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rows = [{"id": f"invig.{i}", "image_path": "elsewhere/x.jpg", "bbox": [2.0, 3.0, 20.0, 30.0],
+             "category": "mug", "dialog": [["", f"Pass me mug {i}."], ["Which one?", "The red one."]],
+             "image": {"bytes": imgs["oi"], "path": "x.jpg"}} for i in range(3)]
+    ann = tmp_path / "invig_validation.parquet"
+    pq.write_table(pa.Table.from_pylist(rows), ann, row_group_size=2)  # two row groups
+    stats = ConversionStats()
+    recs = list(read_invig(ann, str(tmp_path / "no_images_here"), split="validation", stats=stats))
+    assert [r.request for r in recs] == [f"Pass me mug {i}." for i in range(3)]
+    assert recs[0].turns == [("Which one?", "The red one.")] and recs[0].image == imgs["oi"]
+    assert (recs[0].width, recs[0].height) == (50, 40) and stats.converted == 3 and not stats.rejected
+
+
 def test_invig_api_layout_matches_target_among_objects(tmp_path, imgs):
     row = {"id": 3, "filename": "a1b2c3.jpg", "width": 50, "height": 40,
            "ann": {"bboxes": [[0, 0, 10, 10], [20, 20, 40, 35]], "ref_exp": "Give me that.",
