@@ -35,6 +35,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.data.num_workers = 1  # decode/tokenise in a grain worker, off the trainer's process
     c.data.tasks.guesser = 2.0  # grounding is the slowest skill to learn from scratch
     c.data.tasks.detection = 1.0  # every object's box: dense grounding supervision (OFA pre-training task)
+    # Encoder prompts average 28 of 96 tokens and targets 13 of 32: length-bucketed batches (windows
+    # of 16 batches sorted by length) skip most of the padding in ~9 batch shapes (one compile each);
+    # --config.data.bucket_window=0 turns it off.
+    c.data.length_buckets = (16, 32, 48, 64)
+    c.data.dec_length_buckets = (8,)
+    c.data.bucket_window = 16
 
     c.optim.lr = 1e-3
     c.optim.schedule = "cosine"
@@ -58,4 +64,5 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.train.ckpt_every = 2
         c.data.batch_size = 8
         c.data.num_workers = 0
+        c.data.bucket_window = 0  # one batch shape: one compile
     return c

@@ -1,4 +1,4 @@
-"""The grain input pipeline: Record files -> task examples -> fixed-shape model batches.
+"""The grain input pipeline: Record files -> task examples -> model batches (fixed or length-bucketed shapes).
 
 One dialogue record becomes task examples (prompt formats live in `sinvig_jax.prompts`):
 
@@ -37,8 +37,10 @@ Batch dict (numpy; leading dim B = per-process batch, or the eval batch):
 
   image         float32 [B, S, S, 3]  in [-1, 1]; warped (aspect not kept) to S = model.image_size,
                                       bilinear, as TiO does
-  enc_tokens    int32   [B, L]        encoder text ids, 0 = pad; L = model.max_enc_text_len
-  dec_inputs    int32   [B, T]        <s> target, 0 = pad; T = model.max_dec_len
+  enc_tokens    int32   [B, L]        encoder text ids, 0 = pad; L = model.max_enc_text_len (or the
+                                      batch's encoder bucket, below)
+  dec_inputs    int32   [B, T]        <s> target, 0 = pad; T = model.max_dec_len (or the batch's
+                                      decoder bucket)
   dec_targets   int32   [B, T]        target </s> (dec_inputs shifted left), 0 = ignore
   dec_mask      float32 [B, T]        1.0 where dec_targets is a real token (loss weights)
   task_id       int32   [B]           index into TASKS (prompts.Task order)
@@ -50,6 +52,17 @@ Batch dict (numpy; leading dim B = per-process batch, or the eval batch):
   record_index  int32   [B]           index of the record in its file
   valid         bool    [B]           False only for padding rows of eval batches
 
+Length buckets (training only; off by default): with `data.bucket_window` = W > 0 and
+`data.length_buckets` / `data.dec_length_buckets` (encoder / decoder sizes, e.g. (16, 32, 48, 64) and
+(8,); the model maximum is always added, an empty list keeps that side at its maximum), each
+process reads windows of W batches' examples, sorts a window by (decoder bucket, encoder length)
+(stable), cuts it into W batches, emits them in an order shuffled per window (seeded by shuffle_seed
+and the window number), and cuts each batch's enc_tokens to the smallest encoder size >= its longest
+prompt and dec_inputs / dec_targets / dec_mask to the smallest decoder size >= its longest target. The
+tasks are mixed in every batch, so padding to each batch's longest row alone would save little; sorting
+a window groups short prompts and targets together. The examples are those of the unbucketed stream,
+W batches at a time in another order, none cut. Needs process_count == 1 for now.
+
 Invalid records (undecodable bytes or image, image size mismatch, box outside the image, empty
 request or turn) and unlabeled ones are skipped, logged with the record's name and counted;
 `TrainIterator.counters` holds {'examples', 'invalid', 'unlabeled', 'no_task'} ('no_task': a valid
@@ -57,7 +70,10 @@ record none of whose enabled tasks applies, e.g. only questioner enabled and no 
 
 Checkpointing: `TrainIterator` is a `grain.DatasetIterator`; `get_state()` is a JSON-able dict
 (grain's own state plus the counters) and `set_state()` restores it, so resuming yields exactly the
-batch that would have come next (same config, process count and num_workers). With orbax use grain's
+batch that would have come next (same config, process count and num_workers). With length buckets the
+state is the parent's state at the start of the current window plus the number of its batches already
+emitted; restoring re-reads that window. The counters then count a window's skipped records with its
+first emitted batch (exact at window ends, ahead by at most one window in between). With orbax use grain's
 handler: `ocp.args.Composite(..., data=grain.checkpoint.CheckpointSave(it))` to save and
 `grain.checkpoint.CheckpointRestore(it)` to restore into a freshly made iterator.
 """
@@ -430,10 +446,135 @@ class _Counter:
             log.warning("skipping %s record (%d skipped in this process): %s", kind, self._rejected, ex["msg"])
         return False
 
-    def attach(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        batch[_COUNTS_KEY] = self._pending.copy()
+    def take(self) -> np.ndarray:
+        """The counts since the last take (int64[len(COUNTER_NAMES)]), and resets them."""
+        out = self._pending.copy()
         self._pending[:] = 0
+        return out
+
+    def attach(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        batch[_COUNTS_KEY] = self.take()
         return batch
+
+
+# -- length buckets ------------------------------------------------------------------------------
+
+_DEC_KEYS = ("dec_inputs", "dec_targets", "dec_mask")
+_BUCKET_SALT = _source_key("length_buckets")  # decorrelates the window order from other draws
+
+
+def _bucket_sizes(sizes: Sequence[int], max_len: int, what: str) -> tuple[int, ...]:
+    """Sorted distinct sizes, each in [1, max_len], with max_len appended (so nothing is ever cut)."""
+    sizes = [int(s) for s in sizes]
+    bad = [s for s in sizes if not 0 < s <= max_len]
+    if bad:
+        raise ValueError(f"{what} {bad} not in [1, {max_len}]")
+    return tuple(sorted(set(sizes) | {max_len}))
+
+
+def _lengths(tokens: np.ndarray) -> np.ndarray:
+    """Per row: 1 + the index of the last non-pad token (0 for an all-pad row)."""
+    return np.where(tokens != tk.PAD_ID, np.arange(1, tokens.shape[1] + 1), 0).max(1)
+
+
+def _fit(n: int, sizes: tuple[int, ...]) -> int:
+    return sizes[int(np.searchsorted(sizes, n))]  # the smallest size >= n (sizes end with the max)
+
+
+class _BucketedBatchIterDataset(grain.IterDataset):
+    """Windowed length bucketing, in place of `.batch(batch_size, drop_remainder=True)`.
+
+    Pulls `window * batch_size` examples, sorts them (stable) by (decoder bucket, encoder length),
+    cuts them into `window` batches and emits those in the order `default_rng((seed, salt, w))
+    .permutation(window)` of window w. Each batch's `enc_tokens` is cut to the smallest of
+    `enc_sizes` >= its longest row, `dec_inputs` / `dec_targets` / `dec_mask` to the smallest of
+    `dec_sizes` >= its longest target; every other field is as `.batch` stacks it. The counts the
+    window consumed (`counter.take()`) go to the window's first emitted batch, zeros to the others.
+    """
+
+    def __init__(self, parent: grain.IterDataset, batch_size: int, window: int, enc_sizes: tuple[int, ...],
+                 dec_sizes: tuple[int, ...], seed: int, counter: _Counter):
+        super().__init__(parent)
+        self.batch_size, self.window = int(batch_size), int(window)
+        self.enc_sizes, self.dec_sizes, self.seed, self.counter = enc_sizes, dec_sizes, int(seed), counter
+
+    def __iter__(self) -> _BucketedBatchIterator:
+        return _BucketedBatchIterator(self._parent.__iter__(), self)
+
+    def __str__(self) -> str:
+        return (f"BucketedBatchIterDataset(batch_size={self.batch_size}, window={self.window}, "
+                f"enc={self.enc_sizes}, dec={self.dec_sizes})")
+
+
+class _BucketedBatchIterator(grain.DatasetIterator):
+    """State: {'parent': the parent's state at the start of the current window, 'window': its
+    number, 'emitted': how many of its batches were returned}. `set_state` re-reads that window from
+    the parent and skips the emitted batches (their counts were already taken), so resuming is exact;
+    between windows the state is the parent's current state with emitted 0."""
+
+    def __init__(self, parent: grain.DatasetIterator, spec: _BucketedBatchIterDataset):
+        super().__init__(parent)
+        self._spec = spec
+        self._window = 0  # number of the next window to read
+        self._start: Any = None  # parent state at the start of the current window
+        self._emitted = 0
+        self._batches: list[dict[str, np.ndarray]] = []  # the current window's batches not yet returned
+
+    def _read_window(self, skip: int) -> None:
+        spec = self._spec
+        self._start = self._parent.get_state()
+        examples = []
+        for _ in range(spec.window * spec.batch_size):
+            try:
+                examples.append(next(self._parent))
+            except StopIteration:
+                break
+        counts = spec.counter.take()
+        n = len(examples) // spec.batch_size
+        if not n:
+            raise StopIteration
+        cols = {k: np.stack([e[k] for e in examples[: n * spec.batch_size]]) for k in examples[0]}
+        enc_len = _lengths(cols["enc_tokens"])
+        dec_len = np.maximum(_lengths(cols["dec_inputs"]), _lengths(cols["dec_targets"]))
+        dec_bucket = np.searchsorted(spec.dec_sizes, dec_len)
+        order = np.lexsort((np.arange(len(enc_len)), enc_len, dec_bucket))  # the last key sorts first
+        batches = []
+        for b in range(n):
+            rows = order[b * spec.batch_size:(b + 1) * spec.batch_size]
+            enc_w = _fit(int(enc_len[rows].max()), spec.enc_sizes)
+            dec_w = _fit(int(dec_len[rows].max()), spec.dec_sizes)
+            batch = {k: v[rows] for k, v in cols.items()}  # fancy indexing: fresh contiguous arrays
+            batch["enc_tokens"] = np.ascontiguousarray(batch["enc_tokens"][:, :enc_w])
+            for k in _DEC_KEYS:
+                batch[k] = np.ascontiguousarray(batch[k][:, :dec_w])
+            batch[_COUNTS_KEY] = np.zeros_like(counts)
+            batches.append(batch)
+        perm = np.random.default_rng((spec.seed, _BUCKET_SALT, self._window)).permutation(n)
+        batches = [batches[i] for i in perm]
+        batches[0][_COUNTS_KEY] = counts
+        self._batches, self._emitted = batches[skip:], min(skip, n)
+        self._window += 1
+
+    def __next__(self) -> dict[str, np.ndarray]:
+        if not self._batches:
+            self._read_window(0)
+        self._emitted += 1
+        return self._batches.pop(0)
+
+    def get_state(self) -> dict[str, Any]:
+        if self._batches:
+            return {"parent": self._start, "window": self._window - 1, "emitted": self._emitted}
+        return {"parent": self._parent.get_state(), "window": self._window, "emitted": 0}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self._parent.set_state(state["parent"])
+        self._window, self._batches = int(state["window"]), []
+        self._spec.counter.take()  # counts read ahead before the restore belong to no batch
+        if int(state["emitted"]):
+            self._read_window(int(state["emitted"]))
+
+    def __str__(self) -> str:
+        return str(self._spec).replace("IterDataset", "Iterator", 1)
 
 
 class TrainIterator(grain.DatasetIterator):
@@ -477,12 +618,33 @@ def _process(process_index: int | None, process_count: int | None) -> tuple[int,
     return process_index, process_count
 
 
+def length_buckets(config) -> tuple[int, tuple[int, ...], tuple[int, ...]] | None:
+    """(bucket_window, encoder sizes, decoder sizes) of `config.data`, or None when bucketing is off
+    (data.bucket_window 0, or both size lists empty). Each size list ends with the model's maximum
+    length (added if absent); an empty list keeps that side at its maximum."""
+    d = config.data
+    window = int(d.get("bucket_window", 0) or 0)
+    enc, dec = tuple(d.get("length_buckets", ()) or ()), tuple(d.get("dec_length_buckets", ()) or ())
+    if window < 0:
+        raise ValueError(f"data.bucket_window {window} < 0")
+    if not window or not (enc or dec):
+        return None
+    _, max_enc, max_dec = _shapes(config)
+    return (window, _bucket_sizes(enc, max_enc, "data.length_buckets"),
+            _bucket_sizes(dec, max_dec, "data.dec_length_buckets"))
+
+
 def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int | None = None,
                         process_count: int | None = None) -> TrainIterator:
     """Infinite iterator of this process's training batches (leading dim batch_size // process_count).
 
     Deterministic given config.data.shuffle_seed; `config.data.num_workers` grain worker processes
     (0 = in-process, with `config.data.get('read_threads', 2)` reader threads).
+
+    With length buckets on (`length_buckets(config)`: data.bucket_window > 0 and data.length_buckets /
+    data.dec_length_buckets) the batches' text widths vary (see "Length buckets" in the module
+    docstring); that needs process_count == 1 for now (ValueError otherwise), since every process
+    would bucket its own shard and the per-process shapes of one global batch could differ.
     """
     process_index, process_count = _process(process_index, process_count)
     global_batch = int(config.data.batch_size)
@@ -506,12 +668,23 @@ def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int |
     threads = int(config.data.get("read_threads", 2))
     counter = _Counter()
     it = (ds.to_iter_dataset(grain.ReadOptions(num_threads=threads, prefetch_buffer_size=max(16, 2 * batch)))
-          .filter(counter.keep)
-          .batch(batch, drop_remainder=True)
-          .map(counter.attach))
+          .filter(counter.keep))
+    buckets = length_buckets(config)
+    if buckets is None:
+        it = it.batch(batch, drop_remainder=True).map(counter.attach)
+    else:
+        if process_count > 1:
+            raise ValueError("data.length_buckets needs process_count == 1 for now (each process would "
+                             f"bucket its own shard, so batch shapes would differ across the {process_count} "
+                             "processes); set data.bucket_window=0")
+        window, enc_sizes, dec_sizes = buckets
+        it = _BucketedBatchIterDataset(it, batch, window, enc_sizes, dec_sizes, seed, counter)
     workers = int(config.data.num_workers)
     if workers > 0:
-        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=2))
+        # Bucketing reads a whole window before its first batch (each worker buckets its own slice):
+        # buffer a window so that the read overlaps the training steps on the previous one.
+        per_worker = 2 if buckets is None else max(2, buckets[0])
+        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=per_worker))
     return TrainIterator(iter(it), [(n, w, ln) for (n, w, _), ln in zip(sources, lengths, strict=True)])
 
 

@@ -310,6 +310,10 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                dynamic_ncols=True, mininterval=2.0)
     last: dict[str, Any] = {}
     t_log, n_log = time.perf_counter(), 0
+    # Length-bucketed batches (data.length_buckets) vary in text width: jit compiles once per
+    # (encoder, decoder) width. Each first step of a width is timed on its own (compile + one step),
+    # added to compile_s and kept out of step_time_s / examples_per_s.
+    compiled: dict[tuple[int, int], float] = {}
     compile_s = None
     global_bs = config.data.batch_size
     try:
@@ -317,13 +321,23 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
             local = next(train_iter)
             batch = {k: jax.make_array_from_process_local_data(bsharding, v) for k, v in local.items()
                      if k in ("image", "enc_tokens", "dec_inputs", "dec_targets", "task_id")}
+            widths = (local["enc_tokens"].shape[1], local["dec_inputs"].shape[1])
+            new_shape = widths not in compiled
+            if new_shape and compiled:
+                jax.block_until_ready(state)  # the steps already queued count as training time
             t0 = time.perf_counter()
             state, metrics = train_step(state, batch)
-            if compile_s is None:
+            if new_shape:
                 jax.block_until_ready(metrics["loss"])
-                compile_s = time.perf_counter() - t0
-                writer.write(step, {"compile_s": compile_s})
-                t_log, n_log = time.perf_counter(), 0
+                compiled[widths] = dt = time.perf_counter() - t0
+                compile_s = sum(compiled.values())
+                writer.write(step, {"compile_s": compile_s, "compiled_shapes": len(compiled)})
+                if len(compiled) == 1:  # the first step: also drop the input pipeline's warm-up
+                    t_log, n_log = time.perf_counter(), 0
+                else:
+                    t_log += dt
+                    log.info("step %d: compiled the train step for text widths %s in %.1f s (%d shapes)",
+                             step, widths, dt, len(compiled))
             else:
                 n_log += 1
             bar.update(1)
@@ -361,6 +375,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
         ckpt.close()
         writer.close()
     last["compile_s"] = compile_s
+    last["compiled_shapes"] = len(compiled)
     last["step"] = end
     return last
 

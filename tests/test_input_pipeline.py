@@ -343,6 +343,103 @@ def test_corrupt_records_are_skipped_counted_and_named(tokenizer, tmp_path, capl
         assert name in caplog.text, name
 
 
+# -- length buckets ------------------------------------------------------------------------------
+ENC_SIZES, DEC_SIZES = (32, 48, 64, 96), (4, 8)
+
+
+def _bucketed(data_dir, *, window=3, batch=4, workers=0):
+    rec_lib.write_records(data_dir / "b.arrayrecord", [_record(0, source="b", image=b"not a png")]
+                          + [_record(i, source="b", turns=TURNS[: i % 4]) for i in range(1, 6)])
+    _write(data_dir / "a.arrayrecord", 10, "a")
+    c = _config(data_dir, {"a": 1.0, "b": 1.0}, batch=batch, workers=workers)
+    c.data.length_buckets, c.data.dec_length_buckets, c.data.bucket_window = ENC_SIZES, DEC_SIZES, window
+    return c
+
+
+def _examples(batches):
+    """Multiset of (source, record, task, turn, enc text ids, decoder target ids) over batches."""
+    out = []
+    for b in batches:
+        for i in range(len(b["task_id"])):
+            enc, dec = b["enc_tokens"][i], b["dec_targets"][i]
+            out.append((int(b["source_id"][i]), int(b["record_index"][i]), int(b["task_id"][i]), int(b["turn"][i]),
+                        tuple(enc[enc != 0].tolist()), tuple(dec[dec != 0].tolist())))
+    return sorted(out)
+
+
+def test_length_buckets_cut_each_batch_to_its_bucket_and_keep_every_example(tokenizer, tmp_path):
+    cfg = _bucketed(tmp_path)
+    it = ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+    batches = _take(it, 12)  # 4 windows of 3 batches
+    enc_sizes, dec_sizes = (*ENC_SIZES, L), (*DEC_SIZES, T)
+    for b in batches:
+        enc_w, dec_w = b["enc_tokens"].shape[1], b["dec_inputs"].shape[1]
+        enc_len = ip._lengths(b["enc_tokens"]).max()
+        dec_len = max(ip._lengths(b["dec_inputs"]).max(), ip._lengths(b["dec_targets"]).max())
+        assert enc_w == min(s for s in enc_sizes if s >= enc_len), (enc_w, enc_len)
+        assert dec_w == min(s for s in dec_sizes if s >= dec_len), (dec_w, dec_len)
+        assert b["dec_targets"].shape == b["dec_mask"].shape == (4, dec_w)
+        np.testing.assert_array_equal(b["dec_mask"], b["dec_targets"] != 0)
+        assert b["image"].shape == (4, S, S, 3) and b["target_box"].shape == (4, 4)
+    assert len({(b["enc_tokens"].shape[1], b["dec_inputs"].shape[1]) for b in batches}) >= 3
+    # The same examples as the unbucketed stream over the same 12 batches, no token cut; same counts.
+    cfg.data.bucket_window = 0
+    plain = ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+    want = _take(plain, 12)
+    assert _examples(batches) == _examples(want)
+    assert it.counters == plain.counters and it.counters["invalid"] >= 1
+    # Each window holds the examples of the same 3 unbucketed batches, reordered: every batch's rows
+    # sorted by (decoder bucket, encoder length).
+    windows = [_examples(batches[w * 3:(w + 1) * 3]) for w in range(4)]
+    assert windows == [_examples(want[w * 3:(w + 1) * 3]) for w in range(4)]
+    assert any(_examples([x]) != _examples([y]) for x, y in zip(batches, want, strict=True))
+    for b in batches:
+        dec_len = np.maximum(ip._lengths(b["dec_inputs"]), ip._lengths(b["dec_targets"]))
+        key = list(zip(np.searchsorted(dec_sizes, dec_len).tolist(), ip._lengths(b["enc_tokens"]).tolist(),
+                       strict=True))
+        assert key == sorted(key)
+    again = _take(ip.make_train_iterator(_bucketed(tmp_path), tokenizer, process_index=0, process_count=1), 12)
+    for x, y in zip(batches, again, strict=True):  # deterministic
+        _equal(x, y)
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_length_buckets_resume_mid_window_exactly(tokenizer, tmp_path, workers):
+    cfg = _bucketed(tmp_path, workers=workers)
+    it = ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+    first = _take(it, 4)  # one batch into the second window
+    state = json.loads(json.dumps(it.get_state()))
+    if not workers:  # (with workers, grain's state holds each worker's)
+        assert state["pipeline"]["emitted"] == 1 and state["pipeline"]["window"] == 1
+    want = _take(it, 5)  # the rest of window 1 and all of window 2
+    it.close()
+    again = ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+    again.set_state(state)
+    got = _take(again, 5)
+    for x, y in zip(got, want, strict=True):
+        _equal(x, y)
+    assert again.counters == it.counters
+    again.close()
+    if workers:  # a worker bucket exactly as the main process does
+        cfg.data.num_workers = 0
+        local = _take(ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1), 9)
+        for x, y in zip(first + want, local, strict=True):
+            _equal(x, y)
+
+
+def test_length_buckets_off_by_default_and_config_errors(tokenizer, tmp_path):
+    cfg = _bucketed(tmp_path)
+    assert ip.length_buckets(cfg) == (3, (*ENC_SIZES, L), (*DEC_SIZES, T))
+    assert ip.length_buckets(_config(tmp_path, {"a": 1.0})) is None  # configs/common.py: off
+    cfg.data.dec_length_buckets = ()
+    assert ip.length_buckets(cfg)[2] == (T,)  # an empty side stays at its maximum
+    with pytest.raises(ValueError, match="needs process_count == 1"):
+        ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=2)
+    cfg.data.length_buckets = (16, 2 * L)
+    with pytest.raises(ValueError, match=r"data.length_buckets \[320\] not in \[1, 160\]"):
+        ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+
+
 # -- evaluation ----------------------------------------------------------------------------------
 def test_eval_batches_are_deterministic_and_padded(tokenizer, tmp_path):
     recs = [_record(i, turns=TURNS[: i % 4]) for i in range(5)]  # record 0 and 4 have no turns

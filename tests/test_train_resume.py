@@ -17,9 +17,27 @@ def losses(workdir):
     return {r["step"]: r["loss"] for r in read_jsonl(os.path.join(workdir, "metrics.jsonl")) if "loss" in r}
 
 
-@pytest.fixture(scope="module")
-def runs(tiny_world, tmp_path_factory):
-    cfg = tiny_train_config(tiny_world, total_steps=8, log_every=1, ckpt_every=4, eval_every=0)
+@pytest.fixture(scope="module", autouse=True)
+def compile_cache(tmp_path_factory):
+    """JAX's persistent compilation cache for this module's runs: every `train` call jits its own step
+    function, so without it each run recompiles the same programs (one per batch shape)."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache
+
+    keys = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+            "jax_persistent_cache_min_entry_size_bytes")
+    before = {k: getattr(jax.config, k) for k in keys}
+    for k, v in zip(keys, (str(tmp_path_factory.mktemp("jax_cache")), 0, 0), strict=True):
+        jax.config.update(k, v)
+    compilation_cache.reset_cache()
+    yield
+    for k, v in before.items():
+        jax.config.update(k, v)
+    compilation_cache.reset_cache()
+
+
+def full_and_resumed(cfg, tmp_path_factory):
+    """Workdirs of 8 uninterrupted steps and of 4 steps, stopped, then resumed to 8; the first 4 losses."""
     full = str(tmp_path_factory.mktemp("full"))
     train.train(cfg, full)
     part = str(tmp_path_factory.mktemp("part"))
@@ -29,12 +47,34 @@ def runs(tiny_world, tmp_path_factory):
     return cfg, full, part, first
 
 
-def test_resume_matches_uninterrupted(runs):
+@pytest.fixture(scope="module")
+def runs(tiny_world, tmp_path_factory):
+    cfg = tiny_train_config(tiny_world, total_steps=8, log_every=1, ckpt_every=4, eval_every=0)
+    return full_and_resumed(cfg, tmp_path_factory)
+
+
+def assert_resumed_exactly(runs):
     _, full, part, first = runs
     a, b = losses(full), losses(part)
     assert sorted(first) == [1, 2, 3, 4] and sorted(b) == list(range(1, 9))
     # Same batches (data-iterator state restored) and same dropout keys (folded from the step).
     np.testing.assert_allclose([b[s] for s in range(1, 9)], [a[s] for s in range(1, 9)], rtol=1e-5)
+
+
+def test_resume_matches_uninterrupted(runs):
+    assert_resumed_exactly(runs)
+
+
+def test_resume_matches_uninterrupted_with_length_buckets(tiny_world, tmp_path_factory):
+    cfg = tiny_train_config(tiny_world, total_steps=8, log_every=1, ckpt_every=4, eval_every=0)
+    # windows of 3 batches: the step-4 checkpoint is one batch into the second window
+    cfg.data.update(length_buckets=(32, 48), dec_length_buckets=(8,), bucket_window=3)
+    bucketed = full_and_resumed(cfg, tmp_path_factory)
+    assert_resumed_exactly(bucketed)
+    rows = read_jsonl(os.path.join(bucketed[1], "metrics.jsonl"))
+    shapes = [r["compiled_shapes"] for r in rows if "compiled_shapes" in r]
+    assert shapes[0] == 1 and shapes[-1] > 1  # several batch widths, each compiled once
+    assert any("examples_per_s" in r for r in rows)
 
 
 def test_checkpoint_contents(runs):
