@@ -43,10 +43,16 @@ def main(argv=None) -> int:
     p.add_argument("--config", default="configs/tabletop_tiny.py")
     p.add_argument("--batch", type=int, default=None, help="default: config.data.batch_size")
     p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--enc_len", type=int, default=None,
+                   help="encoder text width (a length bucket); default model.max_enc_text_len")
+    p.add_argument("--dec_len", type=int, default=None, help="decoder width; default model.max_dec_len")
     a = p.parse_args(argv)
     config = config_lib.config_from_cli(a.config, overrides)
     m = config.model
     bs = a.batch or config.data.batch_size
+    enc_len, dec_len = a.enc_len or m.max_enc_text_len, a.dec_len or m.max_dec_len
+    if not (0 < enc_len <= m.max_enc_text_len and 0 < dec_len <= m.max_dec_len):
+        p.error(f"--enc_len / --dec_len must be in [1, {m.max_enc_text_len}] / [1, {m.max_dec_len}]")
     model = build_model(m)
     tx, schedule = optim.make_optimizer(config.optim, 1000)
     state = train.init_state(model, tx, config, jax.random.key(0))
@@ -54,9 +60,9 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(0)
     V = min(m.vocab_size, 1200)
     batch = {"image": rng.uniform(-1, 1, (bs, m.image_size, m.image_size, 3)).astype(np.float32),
-             "enc_tokens": rng.integers(4, V, (bs, m.max_enc_text_len)).astype(np.int32),
-             "dec_inputs": rng.integers(4, V, (bs, m.max_dec_len)).astype(np.int32),
-             "dec_targets": rng.integers(4, V, (bs, m.max_dec_len)).astype(np.int32),
+             "enc_tokens": rng.integers(4, V, (bs, enc_len)).astype(np.int32),
+             "dec_inputs": rng.integers(4, V, (bs, dec_len)).astype(np.int32),
+             "dec_targets": rng.integers(4, V, (bs, dec_len)).astype(np.int32),
              "task_id": np.zeros(bs, np.int32)}
     t = time.perf_counter()
     compiled = step.lower(state, batch).compile()
@@ -75,7 +81,8 @@ def main(argv=None) -> int:
     step_s = float(np.median(times))
     peak, n = matmul_peak()
     achieved = flops / step_s
-    print(f"| {a.config} | {jax.devices()[0].device_kind} x{jax.device_count()} | {bs} | {step_s * 1e3:.1f} | "
+    print(f"| {a.config} enc {enc_len} dec {dec_len} | {jax.devices()[0].device_kind} x{jax.device_count()} | "
+          f"{bs} | {step_s * 1e3:.1f} | "
           f"{bs / step_s:.0f} | {compile_s:.1f} | {flops / bs / 1e9:.3f} | {achieved / 1e9:.1f} | "
           f"{peak / 1e9:.1f} (n={n}) | {100 * achieved / peak:.1f}% |")
     print("columns: config | device | batch | step ms (median) | examples/s | compile s | GFLOP/example "

@@ -1,12 +1,15 @@
-"""Does a checkpoint look at the image? Per-task val loss with the true images vs images shifted by one
-row of the batch (every example gets another scene's picture).
+"""Does a checkpoint look at the image, and at the words? Per-task val loss with the true inputs vs the
+images shifted by one row among the batch's examples of the same task (every example gets another
+record's picture), and vs the encoder text shifted likewise (another record's prompt of the same task:
+request, dialogue, question; the fixed caption and detection prompts cannot change).
 
   python benchmarks/image_use.py --checkpoint workdirs/tabletop_r0 [--data data/tabletop] [--split val]
 
-A model that ignores the image scores the same on both; the gap (shuffled - true, nats per target
-token) is what the picture is worth to each role. Teacher-forced, plain cross-entropy (no label
-smoothing or soft bins) on the tasks the checkpoint was trained on, --max_examples examples in all.
-Prints a markdown table.
+A model that ignores the image scores the same with both images; the gap (shuffled - true, nats per
+target token) is what the picture is worth to each role, and the text gap what the prompt is worth
+(a Guesser that finds objects but does not read the request has an image gap and no text gap).
+Teacher-forced, plain cross-entropy (no label smoothing or soft bins) on the tasks the checkpoint
+was trained on, --max_examples examples in all. Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -26,6 +29,16 @@ from sinvig_jax.input_pipeline import TASKS, make_eval_batches, task_weights  # 
 from sinvig_jax.models import build_model  # noqa: E402
 from sinvig_jax.tokenizer import Tokenizer  # noqa: E402
 from sinvig_jax.train import cross_entropy, task_sums  # noqa: E402
+
+
+def shift_within_task(x: np.ndarray, task_id: np.ndarray) -> np.ndarray:
+    """Rows of x moved by one place among the rows of the same task (eval batches hold all tasks of one
+    record next to each other, so a plain shift would mostly pair a row with its own record)."""
+    out = x.copy()
+    for t in np.unique(task_id):
+        rows = np.flatnonzero(task_id == t)
+        out[rows] = x[np.roll(rows, 1)]
+    return out
 
 
 def main(argv=None) -> dict[str, dict[str, float]]:
@@ -54,17 +67,19 @@ def main(argv=None) -> dict[str, dict[str, float]]:
         return task_sums(loss, w, b["task_id"])
 
     out: dict[str, dict[str, float]] = {}
-    for name, shift in (("true", 0), ("shuffled", 1)):
+    for name, key, shift in (("true", "image", 0), ("shuffled", "image", 1), ("shuffled_text", "enc_tokens", 1)):
         tot, n = np.zeros(len(TASKS)), np.zeros(len(TASKS))
         for b in batches:
-            b = dict(b, image=np.roll(b["image"], shift, axis=0))
+            if shift:
+                b = dict(b, **{key: shift_within_task(b[key], b["task_id"])})
             s, w = jax.device_get(losses(variables, b))
             tot, n = tot + s, n + w
         out[name] = {t.value: float(tot[i] / n[i]) for i, t in enumerate(TASKS) if n[i] > 0}
     print(f"checkpoint {a.checkpoint} step {step}, split {a.split}: val loss per target token (nats)\n")
-    print("| task | true images | shuffled images | gap |\n|---|---|---|---|")
+    print("| task | true inputs | shuffled images | image gap | shuffled text | text gap |\n|---|---|---|---|---|---|")
     for t in out["true"]:
-        print(f"| {t} | {out['true'][t]:.3f} | {out['shuffled'][t]:.3f} | {out['shuffled'][t] - out['true'][t]:+.3f} |")
+        tr, im, tx = out["true"][t], out["shuffled"][t], out["shuffled_text"][t]
+        print(f"| {t} | {tr:.3f} | {im:.3f} | {im - tr:+.3f} | {tx:.3f} | {tx - tr:+.3f} |")
     return out
 
 

@@ -36,8 +36,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.data.tasks.guesser = 2.0  # grounding is the slowest skill to learn from scratch
     c.data.tasks.detection = 1.0  # every object's box: dense grounding supervision (OFA pre-training task)
     # Encoder prompts average 28 of 96 tokens and targets 13 of 32: length-bucketed batches (windows
-    # of 16 batches sorted by length) skip most of the padding in ~9 batch shapes (one compile each);
-    # --config.data.bucket_window=0 turns it off.
+    # of 16 batches sorted by length) skip most of the padding in ~9 batch shapes (one compile each,
+    # 173 s in all), 100-124 examples/s instead of 56-72; --config.data.bucket_window=0 turns it off.
     c.data.length_buckets = (16, 32, 48, 64)
     c.data.dec_length_buckets = (8,)
     c.data.bucket_window = 16
@@ -46,11 +46,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.optim.schedule = "cosine"
     c.optim.warmup_frac = 0.03
 
-    c.train.total_steps = 2500  # ~20 min on 2 CPU cores (BENCHMARKS.md)
+    c.train.total_steps = 3300  # 19 min 50 s alone on 2 CPU cores, compiles included (BENCHMARKS.md)
     c.train.log_every = 25
-    c.train.eval_every = 500
+    c.train.eval_every = 550
     c.train.eval_batches = 4
-    c.train.ckpt_every = 500
+    c.train.ckpt_every = 550
     c.train.label_smoothing = 0.0
     c.train.bin_label_sigma = 10.0
 

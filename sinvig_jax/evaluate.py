@@ -255,7 +255,9 @@ def render_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
     if "mt_vg" in sec:
         v = sec["mt_vg"]
         notes.append(f"- mt_vg: {v['n']} dialogues, mean IoU {v['mean_iou']:.3f}; SR on the "
-                     f"{v['n_with_turns']} with >= 1 turn: {_pct(v['success_rate_with_turns'])}.")
+                     f"{v['n_with_turns']} with >= 1 turn: {_pct(v['success_rate_with_turns'])}; boxes on some "
+                     f"object (IoU > 0.5) {_pct(v['object_hit_rate'])}, of which on the target "
+                     f"{_pct(v['target_given_object'])} (1 / objects: {_pct(v['chance_given_object'])}).")
     for name in ("ivg", "ivg_user", "hri"):
         if name in sec:
             s = sec[name]

@@ -267,3 +267,16 @@ def test_crossval_specs_and_config_file(tmp_path):
     assert len(dirs) == 4 and dirs[1] == {"questioner": "workdirs/tabletop_r0", "guesser": "workdirs/tabletop_r0",
                                           "oracle": "workdirs/tabletop_r2"}
     assert names["workdirs/tabletop_r2"] == "R2"
+
+
+def test_summarize_boxes_splits_finding_objects_from_choosing_the_target(world):
+    data = ecommon.EvalData.load(world["data"], "test")
+    recs = [r for r in data.records if len(r.boxes) >= 2][:3]
+    data = ecommon.EvalData(recs, split="test")
+    other = [int(np.argmax(np.arange(len(r.boxes)) != r.target)) for r in recs]
+    pred = np.stack([recs[0].boxes[recs[0].target], recs[1].boxes[other[1]], [0.0, 0.0, 0.5, 0.5]]).astype(np.float32)
+    s = grounding.summarize_boxes(pred, data)
+    assert s["success_rate"] == pytest.approx(1 / 3)
+    assert s["object_hit_rate"] == pytest.approx(2 / 3)  # the third box is on nothing
+    assert s["target_given_object"] == pytest.approx(1 / 2)  # one of the two on an object is the target
+    assert s["chance_given_object"] == pytest.approx(np.mean([1 / len(r.boxes) for r in recs]))

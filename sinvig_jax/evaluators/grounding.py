@@ -27,16 +27,31 @@ from sinvig_jax.inference import box_tokens_to_pixels
 from sinvig_jax.prompts import Task
 
 
+def object_hits(pred: np.ndarray, data: EvalData) -> np.ndarray:
+    """[N] bool: the box has IoU > 0.5 with SOME annotated object of its scene (`Record.boxes`)."""
+    return np.asarray([bool((metrics.box_iou(np.repeat(p[None], len(r.boxes), 0), np.asarray(r.boxes)) > 0.5).any())
+                       for p, r in zip(np.asarray(pred, np.float32), data.records, strict=True)])
+
+
 def summarize_boxes(pred: np.ndarray, data: EvalData) -> dict[str, Any]:
-    """Success rate (IoU > 0.5), mean IoU, and the same on records with >= 1 ground-truth turn."""
+    """Success rate (IoU > 0.5), mean IoU, and the same on records with >= 1 ground-truth turn.
+
+    Also splits the errors into finding objects and choosing among them: `object_hit_rate`, the
+    fraction of boxes on some annotated object (IoU > 0.5), and `target_given_object`, the fraction
+    of those that are on the target; a Guesser that finds objects but ignores the words scores the
+    scene's 1 / objects there (`chance_given_object`, the mean of 1 / len(boxes))."""
     iou = metrics.box_iou(pred, data.target_boxes())
     hit = iou > 0.5
+    on_object = object_hits(pred, data)
     with_turns = np.asarray([len(r.turns) > 0 for r in data.records])
     sr, n = metrics.success_rate(hit)
     sr_t, n_t = metrics.success_rate(hit[with_turns])
     return {"success_rate": sr, "n": n, "mean_iou": float(iou.mean()),
             "success_rate_with_turns": sr_t, "n_with_turns": n_t,
             "mean_iou_with_turns": float(iou[with_turns].mean()) if n_t else None,
+            "object_hit_rate": float(on_object.mean()) if n else None,
+            "target_given_object": float(hit[on_object].mean()) if on_object.any() else None,
+            "chance_given_object": float(np.mean([1.0 / len(r.boxes) for r in data.records])) if n else None,
             "_iou": iou}
 
 
