@@ -54,6 +54,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.ckpt_every = 500
     c.train.keep_ckpts = 3
     c.train.best_metric = "val/guesser_success"
+    c.train.init_from = ""  # a checkpoint (workdir or step dir) whose params start a fresh run (train.warm_start)
 
     c.mesh = ml_collections.ConfigDict()
     c.mesh.data = -1  # -1: all remaining devices

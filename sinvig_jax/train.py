@@ -180,6 +180,38 @@ def init_state(model, tx, config: ml_collections.ConfigDict, rng: jax.Array) -> 
                       batch_stats=variables.get("batch_stats", {}), nonfinite=jnp.zeros((), jnp.int32))
 
 
+def warm_start(state: TrainState, path: str, shardings: TrainState) -> TrainState:
+    """`state` with its params (and batch_stats) replaced by those of the checkpoint at `path` (a workdir,
+    its latest step; or a step directory), placed with `shardings`; step, optimiser state and the rest
+    stay as initialised. This is `train.init_from`: fine-tuning from a pretrained model, or the next
+    self-evolution round from the last. Raises ValueError naming every parameter that is missing,
+    unexpected or of another shape."""
+    _, variables, step = ckpt_lib.load_for_inference(path)
+
+    def flat(tree) -> dict[str, Any]:
+        return {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+    for name, ours in (("params", state.params), ("batch_stats", state.batch_stats)):
+        want, got = flat(ours), flat(variables.get(name, {}))
+        missing, unexpected = sorted(set(want) - set(got)), sorted(set(got) - set(want))
+        shapes = [f"{k}: {tuple(np.shape(got[k]))} vs {tuple(want[k].shape)}" for k in sorted(set(want) & set(got))
+                  if tuple(np.shape(got[k])) != tuple(want[k].shape)]
+        if missing or unexpected or shapes:
+            raise ValueError(f"train.init_from={path!r} (step {step}): its {name} do not fit this model: "
+                             f"missing {missing[:8]}{' ...' if len(missing) > 8 else ''}, unexpected "
+                             f"{unexpected[:8]}{' ...' if len(unexpected) > 8 else ''}, other shapes "
+                             f"(checkpoint vs model) {shapes[:8]}")
+    def load(name, ours, sh):  # the checkpoint's values in our tree, dtypes and shardings
+        got = flat(variables[name])
+        return jax.tree_util.tree_map_with_path(
+            lambda k, old, s: jax.device_put(np.asarray(got[jax.tree_util.keystr(k)], old.dtype), s), ours, sh)
+
+    params = load("params", state.params, shardings.params)
+    batch_stats = load("batch_stats", state.batch_stats, shardings.batch_stats) if state.batch_stats else {}
+    log.info("initialised params from %s (step %d); optimiser state and step start fresh", path, step)
+    return dataclasses.replace(state, params=params, batch_stats=batch_stats)
+
+
 def state_shardings(abstract_state: TrainState, mesh) -> TrainState:
     """Params and optimiser moments sharded over `fsdp` by shape; scalars replicated."""
     specs = param_partition_specs(abstract_state, mesh, axis_name="fsdp")
@@ -276,6 +308,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     else:
         state = jax.jit(init_fn, out_shardings=shardings)(jax.random.key(config.seed))
         start = 0
+        if config.train.get("init_from"):
+            state = warm_start(state, config.train.init_from, shardings)
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(abstract.params))
     log.info("model %s: %.2fM parameters", config.model.get("variant", ""), n_params / 1e6)
 

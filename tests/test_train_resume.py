@@ -136,3 +136,36 @@ def test_nonfinite_loss_stops_run_with_checkpoint_intact(runs, tmp_path):
     # later one whose params are still finite
     _, variables, step = ckpt_lib.load_for_inference(str(work))
     assert all(np.isfinite(np.asarray(x)).all() for x in __import__("jax").tree.leaves(variables))
+
+
+def test_init_from_loads_params_and_starts_the_optimiser_fresh(runs, tiny_world, tmp_path):
+    import jax
+
+    from sinvig_jax import optim
+    from sinvig_jax.models import build_model
+
+    cfg, full, _, _ = runs
+    _, source, step = ckpt_lib.load_for_inference(full)
+    assert step == 8
+    # A run started from the 8-step checkpoint: its first loss is the source model's, not a fresh init's.
+    warm = str(tmp_path / "warm")
+    cfg2 = tiny_train_config(tiny_world, total_steps=2, log_every=1, ckpt_every=2, eval_every=0, init_from=full)
+    train.train(cfg2, warm)
+    assert losses(warm)[1] < losses(full)[1] - 0.1
+    _, after, step2 = ckpt_lib.load_for_inference(warm)
+    assert step2 == 2  # the step counts from 0 again
+    # warm_start itself: exactly the checkpoint's params, the optimiser state as initialised.
+    model = build_model(cfg.model)
+    tx, _ = optim.make_optimizer(cfg.optim, 8)
+    state = train.init_state(model, tx, cfg, jax.random.key(1))
+    shardings = jax.tree.map(lambda x: x.sharding, state)
+    warmed = train.warm_start(state, full, shardings)
+    jax.tree.map(np.testing.assert_array_equal, jax.device_get(warmed.params), source["params"])
+    jax.tree.map(np.testing.assert_array_equal, jax.device_get(warmed.opt_state), jax.device_get(state.opt_state))
+    # Another model shape: a clear error naming the parameter.
+    other = tiny_train_config(tiny_world)
+    other.model.ffn_dim = cfg.model.ffn_dim * 2
+    model2 = build_model(other.model)
+    state2 = train.init_state(model2, tx, other, jax.random.key(1))
+    with pytest.raises(ValueError, match=r"train.init_from=.*do not fit this model.*other shapes.*ffn"):
+        train.warm_start(state2, full, jax.tree.map(lambda x: x.sharding, state2))
