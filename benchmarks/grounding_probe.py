@@ -14,6 +14,7 @@ the training ones and on the first --eval `val` dialogues:
   success      greedy Guesser box IoU > 0.5 with the target
   on_object    the box has IoU > 0.5 with some object of the scene
   target_hit   of the boxes on an object, the fraction on the target (chance: 1 / objects, ~0.2)
+  (evaluate's MT-VG fields success_rate / object_hit_rate / target_given_object, same code)
   text_gap     Guesser loss (nats / target token, teacher-forced) with another example's prompt minus
                with its own: 0 for a Guesser that does not read the request
   image_gap    the same with another example's image
@@ -39,8 +40,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from data_pipelines.records import RecordReader  # noqa: E402
-from sinvig_jax import config_lib, metrics, optim  # noqa: E402
+from sinvig_jax import config_lib, optim  # noqa: E402
 from sinvig_jax import tokenizer as tk  # noqa: E402
+from sinvig_jax.evaluators import grounding  # noqa: E402
+from sinvig_jax.evaluators.common import EvalData  # noqa: E402
 from sinvig_jax.inference import make_grounder  # noqa: E402
 from sinvig_jax.input_pipeline import expand_record  # noqa: E402
 from sinvig_jax.models import build_model  # noqa: E402
@@ -122,20 +125,15 @@ def main(argv=None) -> dict:
         for name, (b, recs) in evals.items():
             boxes = np.concatenate([grounder(v, {k: x[i:i + 64] for k, x in b.items()})
                                     for i in range(0, len(recs), 64)])
-            target_iou = metrics.box_iou(boxes, np.stack([r.target_box for r in recs]))
-            best = [int(np.argmax(metrics.box_iou(np.repeat(bx[None], len(r.boxes), 0), np.asarray(r.boxes))))
-                    for bx, r in zip(boxes, recs, strict=True)]
-            on_obj = np.asarray([metrics.box_iou(bx[None], np.asarray(r.boxes)[j][None])[0] > 0.5
-                                 for bx, r, j in zip(boxes, recs, best, strict=True)])
-            hit = target_iou > 0.5
+            found = grounding.summarize_boxes(boxes, EvalData(recs, split=name))
             tf = {k: b[k] for k in ("image", "enc_tokens", "dec_inputs", "dec_targets")}
             true = float(guesser_loss(v, tf))
 
             def shifted(key, tf=tf, true=true):  # the loss with `key` taken from the next example, minus true
                 return float(guesser_loss(v, dict(tf, **{key: np.roll(tf[key], 1, 0)}))) - true
 
-            out[name] = {"success": float(hit.mean()), "on_object": float(on_obj.mean()),
-                         "target_hit": float(hit[on_obj].mean()) if on_obj.any() else None,
+            out[name] = {"success": found["success_rate"], "on_object": found["object_hit_rate"],
+                         "target_hit": found["target_given_object"],
                          "text_gap": shifted("enc_tokens"), "image_gap": shifted("image")}
         return out
 

@@ -51,7 +51,7 @@ from PIL import Image
 from sinvig_jax import prompts
 from sinvig_jax import tokenizer as tk
 from sinvig_jax.inference import ImageFeatures, RoleModel, box_tokens_to_pixels
-from sinvig_jax.prompts import Task
+from sinvig_jax.prompts import Task, bucket  # noqa: F401 (bucket: part of this API)
 
 log = logging.getLogger(__name__)
 
@@ -222,14 +222,6 @@ def length_buckets(max_size: int, min_size: int = 16) -> tuple[int, ...]:
             sizes.append(s * 3 // 2)
         s *= 2
     return (*sizes, max_size)
-
-
-def bucket(n: int, sizes: Sequence[int]) -> int:
-    """The smallest size >= n."""
-    for s in sizes:
-        if s >= n:
-            return s
-    raise ValueError(f"{n} exceeds the largest bucket {sizes[-1]}")
 
 
 def _same_length(**lists: Sequence) -> int:

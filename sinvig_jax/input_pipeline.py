@@ -477,10 +477,6 @@ def _lengths(tokens: np.ndarray) -> np.ndarray:
     return np.where(tokens != tk.PAD_ID, np.arange(1, tokens.shape[1] + 1), 0).max(1)
 
 
-def _fit(n: int, sizes: tuple[int, ...]) -> int:
-    return sizes[int(np.searchsorted(sizes, n))]  # the smallest size >= n (sizes end with the max)
-
-
 class _BucketedBatchIterDataset(grain.IterDataset):
     """Windowed length bucketing, in place of `.batch(batch_size, drop_remainder=True)`.
 
@@ -541,8 +537,8 @@ class _BucketedBatchIterator(grain.DatasetIterator):
         batches = []
         for b in range(n):
             rows = order[b * spec.batch_size:(b + 1) * spec.batch_size]
-            enc_w = _fit(int(enc_len[rows].max()), spec.enc_sizes)
-            dec_w = _fit(int(dec_len[rows].max()), spec.dec_sizes)
+            enc_w = prompts.bucket(int(enc_len[rows].max()), spec.enc_sizes)
+            dec_w = prompts.bucket(int(dec_len[rows].max()), spec.dec_sizes)
             batch = {k: v[rows] for k, v in cols.items()}  # fancy indexing: fresh contiguous arrays
             batch["enc_tokens"] = np.ascontiguousarray(batch["enc_tokens"][:, :enc_w])
             for k in _DEC_KEYS:

@@ -197,3 +197,11 @@ def template_sentences(repeat: int = 20) -> list[str]:
 def stop_target(num_turns: int, total_turns: int) -> str:
     """'yes' (it is clear: ground now) on the full dialogue, 'no' on any shorter prefix."""
     return "yes" if num_turns >= total_turns else "no"
+
+
+def bucket(n: int, sizes: Sequence[int]) -> int:
+    """The smallest of the ascending `sizes` >= n (padded lengths and batch sizes of jitted calls)."""
+    for s in sizes:
+        if s >= n:
+            return s
+    raise ValueError(f"{n} exceeds the largest bucket {sizes[-1]}")

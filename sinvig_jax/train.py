@@ -187,12 +187,11 @@ def warm_start(state: TrainState, path: str, shardings: TrainState) -> TrainStat
     self-evolution round from the last. Raises ValueError naming every parameter that is missing,
     unexpected or of another shape."""
     _, variables, step = ckpt_lib.load_for_inference(path)
-
-    def flat(tree) -> dict[str, Any]:
-        return {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
-
+    keystr = jax.tree_util.keystr
+    loaded = {}
     for name, ours in (("params", state.params), ("batch_stats", state.batch_stats)):
-        want, got = flat(ours), flat(variables.get(name, {}))
+        want = {keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(ours)[0]}
+        got = {keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(variables.get(name, {}))[0]}
         missing, unexpected = sorted(set(want) - set(got)), sorted(set(got) - set(want))
         shapes = [f"{k}: {tuple(np.shape(got[k]))} vs {tuple(want[k].shape)}" for k in sorted(set(want) & set(got))
                   if tuple(np.shape(got[k])) != tuple(want[k].shape)]
@@ -201,15 +200,12 @@ def warm_start(state: TrainState, path: str, shardings: TrainState) -> TrainStat
                              f"missing {missing[:8]}{' ...' if len(missing) > 8 else ''}, unexpected "
                              f"{unexpected[:8]}{' ...' if len(unexpected) > 8 else ''}, other shapes "
                              f"(checkpoint vs model) {shapes[:8]}")
-    def load(name, ours, sh):  # the checkpoint's values in our tree, dtypes and shardings
-        got = flat(variables[name])
-        return jax.tree_util.tree_map_with_path(
-            lambda k, old, s: jax.device_put(np.asarray(got[jax.tree_util.keystr(k)], old.dtype), s), ours, sh)
-
-    params = load("params", state.params, shardings.params)
-    batch_stats = load("batch_stats", state.batch_stats, shardings.batch_stats) if state.batch_stats else {}
+        # the checkpoint's values in our tree, dtypes and shardings
+        loaded[name] = jax.tree_util.tree_map_with_path(
+            lambda k, old, sh, got=got: jax.device_put(np.asarray(got[keystr(k)], old.dtype), sh),
+            ours, getattr(shardings, name))
     log.info("initialised params from %s (step %d); optimiser state and step start fresh", path, step)
-    return dataclasses.replace(state, params=params, batch_stats=batch_stats)
+    return dataclasses.replace(state, params=loaded["params"], batch_stats=loaded["batch_stats"])
 
 
 def state_shardings(abstract_state: TrainState, mesh) -> TrainState:

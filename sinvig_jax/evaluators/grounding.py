@@ -29,7 +29,7 @@ from sinvig_jax.prompts import Task
 
 def object_hits(pred: np.ndarray, data: EvalData) -> np.ndarray:
     """[N] bool: the box has IoU > 0.5 with SOME annotated object of its scene (`Record.boxes`)."""
-    return np.asarray([bool((metrics.box_iou(np.repeat(p[None], len(r.boxes), 0), np.asarray(r.boxes)) > 0.5).any())
+    return np.asarray([bool((metrics.box_iou(p, np.asarray(r.boxes)) > 0.5).any())
                        for p, r in zip(np.asarray(pred, np.float32), data.records, strict=True)])
 
 
