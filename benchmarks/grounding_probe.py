@@ -45,7 +45,7 @@ from sinvig_jax import tokenizer as tk  # noqa: E402
 from sinvig_jax.evaluators import grounding  # noqa: E402
 from sinvig_jax.evaluators.common import EvalData  # noqa: E402
 from sinvig_jax.inference import make_grounder  # noqa: E402
-from sinvig_jax.input_pipeline import expand_record  # noqa: E402
+from sinvig_jax.input_pipeline import REGION_KEYS, expand_record  # noqa: E402
 from sinvig_jax.models import build_model  # noqa: E402
 from sinvig_jax.prompts import Task  # noqa: E402
 from sinvig_jax.train import cross_entropy, init_state, make_train_step  # noqa: E402
@@ -93,7 +93,8 @@ def main(argv=None) -> dict:
         examples += expand_record(with_attribute_labels(rec) if a.detection_attributes else rec, tok, train_cfg,
                                   np.random.default_rng(i))
     width = text_width(examples)
-    train = {k: np.stack([e[k] for e in examples]) for k in KEYS}
+    keys = KEYS + (REGION_KEYS if cfg.model.get("region_heads", False) else ())
+    train = {k: np.stack([e[k] for e in examples]) for k in keys}
     train["enc_tokens"] = train["enc_tokens"][:, :width]
 
     evals = {}
@@ -101,7 +102,7 @@ def main(argv=None) -> dict:
                              ("val", RecordReader(os.path.join(cfg.data.dir, "val.arrayrecord")), 0)):
         recs = [reader[i] for i in range(lo, min(len(reader), lo + a.eval))]
         exs = [expand_record(r, tok, eval_cfg, np.random.default_rng(i))[0] for i, r in enumerate(recs)]
-        b = {k: np.stack([e[k] for e in exs]) for k in (*KEYS, "image_size")}
+        b = {k: np.stack([e[k] for e in exs]) for k in (*keys, "image_size")}
         b["enc_tokens"] = b["enc_tokens"][:, :text_width(exs)]
         evals[name] = (b, recs)
     print(f"{len(examples)} training examples (text width {width}) in {time.perf_counter() - t0:.1f} s", flush=True)
@@ -147,7 +148,9 @@ def main(argv=None) -> dict:
             rounded = {n: {k: (None if x is None else round(x, 3)) for k, x in r.items()}
                        for n, r in results[s].items()}
             print(json.dumps({"step": s, "wall_s": round(time.perf_counter() - t0, 1),
-                              "loss": round(float(m["loss"]), 3), **rounded}), flush=True)
+                              "loss": round(float(m["loss"]), 3),
+                              **{k: round(float(v), 3) for k, v in m.items() if k.startswith("region_")},
+                              **rounded}), flush=True)
     return results
 
 

@@ -264,6 +264,82 @@ def _make_example(record: rec_lib.Record, task: Task, k: int, image: np.ndarray,
     }
 
 
+REGION_WORDS = 4  # word pieces kept per object in the region targets
+REGION_KEYS = ("region_words", "region_bins", "target_cell")  # batch fields with model.region_heads
+# Tasks whose prompt singles out the target (by dialogue or by region): they get a target_cell.
+POINTER_TASKS = (Task.GUESSER, Task.ORACLE_ANSWER, Task.ORACLE_REQUEST)
+
+
+def image_grid(model_config) -> int:
+    """Side of the image-token grid (as models.resnet: stride 4 * 2 ** (stages - 1); JAX-free here)."""
+    return int(model_config.image_size) // (4 * 2 ** (int(model_config.resnet_stages) - 1))
+
+
+def object_descriptions(record: rec_lib.Record) -> list[str]:
+    """A short description per box: 'colour category' where the record's metadata carries the
+    objects' attributes (the tabletop scene graph), else its label ('' where unknown)."""
+    objects = (record.meta.get("scene") or {}).get("objects") if isinstance(record.meta, dict) else None
+    if objects and len(objects) == len(record.boxes) and all("colour" in o and "category" in o for o in objects):
+        return [f"{o['colour']} {o['category']}" for o in objects]
+    return [str(x) for x in record.labels] if len(record.labels) == len(record.boxes) else [""] * len(record.boxes)
+
+
+def _cell(box, record: rec_lib.Record, grid: int) -> int:
+    """Row-major grid cell of a pixel box's centre."""
+    cx = (box[0] + box[2]) / 2 / record.width * grid
+    cy = (box[1] + box[3]) / 2 / record.height * grid
+    return min(max(int(cy), 0), grid - 1) * grid + min(max(int(cx), 0), grid - 1)
+
+
+def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
+                   max_words: int = REGION_WORDS) -> dict[str, np.ndarray]:
+    """Dense grounding targets per image-grid cell (row-major, like the image tokens), for the
+    model's region heads (train.region_loss):
+
+      region_words  int32 [grid*grid, max_words]  word pieces of the object whose box centre falls
+                                                  in the cell (0 = none / padding)
+      region_bins   int32 [grid*grid, 4]          that object's location bins x0 y0 x1 y1 (-1 = no object)
+      target_cell   int32 []                      the cell of the target's box centre
+
+    Where several centres share a cell, the one nearest the cell's centre wins. Objects with no
+    description keep their box (bins) and no words.
+    """
+    n = grid * grid
+    words = np.zeros((n, max_words), np.int32)
+    bins = np.full((n, 4), -1, np.int32)
+    best = np.full(n, np.inf)
+    for box, desc in zip(np.asarray(record.boxes, np.float64).reshape(-1, 4), object_descriptions(record)):
+        cell = _cell(box, record, grid)
+        cx = (box[0] + box[2]) / 2 / record.width * grid
+        cy = (box[1] + box[3]) / 2 / record.height * grid
+        d = (cx - cell % grid - 0.5) ** 2 + (cy - cell // grid - 0.5) ** 2
+        if d >= best[cell]:
+            continue
+        try:
+            b = tk.box_to_bins(box, record.width, record.height)
+        except tk.BoxError as e:
+            raise rec_lib.InvalidRecordError(f"record {record.name}: a box {e}") from e
+        best[cell] = d
+        bins[cell] = b
+        ids = tok.encode(desc)[:max_words] if desc.strip() else []
+        words[cell] = 0
+        words[cell, : len(ids)] = ids
+    return {"region_words": words, "region_bins": bins, "target_cell": np.int32(_cell(record.target_box, record, grid))}
+
+
+def _with_regions(examples: list[dict[str, np.ndarray]], record: rec_lib.Record, tok: tk.Tokenizer,
+                  config) -> list[dict[str, np.ndarray]]:
+    """Adds `region_targets` to each example when the model has region heads (target_cell -1 for
+    tasks whose prompt does not single out the target: questioner, stop, caption, detection)."""
+    if examples and config.model.get("region_heads", False):
+        regions = region_targets(record, tok, image_grid(config.model))
+        for ex in examples:
+            ex.update(regions)
+            if TASKS[int(ex["task_id"])] not in POINTER_TASKS:
+                ex["target_cell"] = np.int32(-1)
+    return examples
+
+
 def _expand(record: rec_lib.Record, tok: tk.Tokenizer, config, rng: np.random.Generator,
             tasks: Iterable[Task]) -> list[dict[str, np.ndarray]]:
     _check(record)
@@ -281,7 +357,7 @@ def _expand(record: rec_lib.Record, tok: tk.Tokenizer, config, rng: np.random.Ge
         else:
             ks = [n]
         out += [_make_example(record, task, k, image, tok, max_enc, max_dec) for k in ks]
-    return out
+    return _with_regions(out, record, tok, config)
 
 
 def expand_record(record: rec_lib.Record, tokenizer: tk.Tokenizer, config,
@@ -314,7 +390,8 @@ def sample_example(record: rec_lib.Record, tokenizer: tk.Tokenizer, config, rng:
     else:
         k = n
     size, max_enc, max_dec = _shapes(config)
-    return _make_example(record, task, k, _record_image(record, size), tokenizer, max_enc, max_dec)
+    ex = _make_example(record, task, k, _record_image(record, size), tokenizer, max_enc, max_dec)
+    return _with_regions([ex], record, tokenizer, config)[0]
 
 
 def _source_key(name: str) -> int:

@@ -33,7 +33,7 @@ from jax.sharding import PartitionSpec as P
 
 from sinvig_jax import checkpoint as ckpt_lib
 from sinvig_jax import config_lib, optim
-from sinvig_jax.input_pipeline import TASKS  # task_id in batches indexes this tuple
+from sinvig_jax.input_pipeline import REGION_KEYS, TASKS  # task_id in batches indexes TASKS
 from sinvig_jax.metric_writers import MetricWriter
 from sinvig_jax.models import build_model
 from sinvig_jax.models.sharding import param_partition_specs
@@ -120,6 +120,48 @@ def cross_entropy(logits: jax.Array, targets: jax.Array, weights: jax.Array, lab
     return loss, correct
 
 
+def region_losses(word_logits: jax.Array, bin_logits: jax.Array, target_logits: jax.Array, words: jax.Array,
+                  bins: jax.Array, target_cell: jax.Array, bin_sigma: float) -> dict[str, jax.Array]:
+    """Mean losses of the dense grounding heads (EncoderDecoder.region_logits) on `region_targets`.
+
+    word: per cell with words, cross-entropy against the uniform distribution over its word
+    pieces (a bag of words), averaged over those cells. box: per cell with an object, the
+    location-bin cross-entropy of each coordinate (Gaussian soft targets of std `bin_sigma`
+    bins when > 0), averaged over those cells' coordinates. target: per example with a
+    `target_cell` (>= 0), cross-entropy of the pointer over the cells. Also the word-piece
+    accuracy of the argmax, the mean absolute bin error of the argmax box and the pointer's
+    accuracy.
+    """
+    logp = jax.nn.log_softmax(word_logits.astype(jnp.float32), -1)  # [B,N,V]
+    wmask = (words > 0).astype(jnp.float32)  # [B,N,P]
+    picked = jnp.take_along_axis(logp, words, axis=-1) * wmask
+    count = wmask.sum(-1)
+    has_words = (count > 0).astype(jnp.float32)
+    word_loss = (-(picked.sum(-1) / jnp.maximum(count, 1.0)) * has_words).sum() / jnp.maximum(has_words.sum(), 1.0)
+    top = jnp.argmax(word_logits, -1)[..., None]
+    word_acc = ((top == words).any(-1) * has_words).sum() / jnp.maximum(has_words.sum(), 1.0)
+
+    num_bins = bin_logits.shape[-1]
+    bmask = (bins >= 0).astype(jnp.float32)  # [B,N,4]
+    t = jnp.maximum(bins, 0)
+    if bin_sigma > 0:
+        ids = jnp.arange(num_bins)
+        dist = jnp.exp(-0.5 * ((ids - t[..., None]) / bin_sigma) ** 2)
+        dist = dist / dist.sum(-1, keepdims=True)
+    else:
+        dist = jax.nn.one_hot(t, num_bins, dtype=jnp.float32)
+    box_ce = optax.softmax_cross_entropy(bin_logits.astype(jnp.float32), dist) * bmask
+    denom = jnp.maximum(bmask.sum(), 1.0)
+    bin_err = (jnp.abs(jnp.argmax(bin_logits, -1) - t) * bmask).sum() / denom
+    tmask = (target_cell >= 0).astype(jnp.float32)
+    tce = optax.softmax_cross_entropy_with_integer_labels(target_logits.astype(jnp.float32),
+                                                          jnp.maximum(target_cell, 0))
+    tden = jnp.maximum(tmask.sum(), 1.0)
+    tacc = ((jnp.argmax(target_logits, -1) == target_cell) * tmask).sum() / tden
+    return {"word_loss": word_loss, "box_loss": box_ce.sum() / denom, "target_loss": (tce * tmask).sum() / tden,
+            "word_acc": word_acc, "bin_err": bin_err, "target_acc": tacc}
+
+
 def task_sums(values: jax.Array, weights: jax.Array, task_id: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Per-task sums of token values and of token weights: float32 [len(TASKS)] each."""
     onehot = jax.nn.one_hot(task_id, len(TASKS), dtype=jnp.float32)  # [B, K]
@@ -130,6 +172,8 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
     label_smoothing = float(config.train.label_smoothing)
     bin_sigma = float(config.train.get("bin_label_sigma", 0.0))
     seed = int(config.seed)
+    regions = bool(config.model.get("region_heads", False))
+    region_weight = float(config.train.get("region_loss_weight", 1.0))
 
     def train_step(state: TrainState, batch: dict[str, jax.Array]) -> tuple[TrainState, dict[str, jax.Array]]:
         rng = jax.random.fold_in(jax.random.key(seed + 1), state.step)
@@ -143,13 +187,21 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
                 variables["batch_stats"] = state.batch_stats
                 mutable = ["batch_stats"]
             out = model.apply(variables, batch["image"], batch["enc_tokens"], batch["dec_inputs"], train=True,
-                              rngs={"dropout": rng}, mutable=mutable)
-            logits, new_vars = out if mutable else (out, {})
+                              rngs={"dropout": rng}, mutable=mutable,
+                              method=model.forward_with_regions if regions else None)
+            outputs, new_vars = out if mutable else (out, {})
+            logits = outputs[0] if regions else outputs
             tok_loss, correct = cross_entropy(logits, targets, weights, label_smoothing, bin_sigma)
             loss = tok_loss.sum() / jnp.maximum(weights.sum(), 1.0)
-            return loss, (tok_loss, correct, new_vars.get("batch_stats", state.batch_stats))
+            aux = {}
+            if regions:  # dense grounding heads (EncoderDecoder.region_logits), added to the token loss
+                aux = region_losses(*outputs[1:], batch["region_words"], batch["region_bins"],
+                                    batch["target_cell"], bin_sigma)
+                loss = loss + region_weight * (aux["word_loss"] + aux["box_loss"] + aux["target_loss"])
+            return loss, (tok_loss, correct, new_vars.get("batch_stats", state.batch_stats), aux)
 
-        (loss, (tok_loss, correct, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        (loss, (tok_loss, correct, new_stats, aux)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params)
         grad_norm = optax.tree.norm(grads)
         updates, new_opt = tx.update(grads, state.opt_state, state.params)
         new_params = optax.apply_updates(state.params, updates)
@@ -165,7 +217,8 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
         corr_k, _ = task_sums(correct, weights, batch["task_id"])
         metrics = {"loss": loss, "accuracy": correct.sum() / jnp.maximum(weights.sum(), 1.0),
                    "grad_norm": grad_norm, "lr": schedule(state.step),
-                   "task_loss": loss_k, "task_correct": corr_k, "task_tokens": w_k}
+                   "task_loss": loss_k, "task_correct": corr_k, "task_tokens": w_k,
+                   **{f"region_{k}": v for k, v in aux.items()}}
         return new_state, metrics
 
     return train_step
@@ -289,6 +342,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     abstract = jax.eval_shape(init_fn, jax.random.key(config.seed))
     shardings = state_shardings(abstract, mesh)
     bsharding = batch_sharding(mesh)
+    batch_keys = ("image", "enc_tokens", "dec_inputs", "dec_targets", "task_id") + (
+        REGION_KEYS if config.model.get("region_heads", False) else ())
 
     # -- checkpoints: resume automatically -------------------------------------------------------------
     ckpt = ckpt_lib.Checkpointer(workdir, keep=config.train.keep_ckpts,
@@ -350,7 +405,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
         for step in range(start + 1, end + 1):
             local = next(train_iter)
             batch = {k: jax.make_array_from_process_local_data(bsharding, v) for k, v in local.items()
-                     if k in ("image", "enc_tokens", "dec_inputs", "dec_targets", "task_id")}
+                     if k in batch_keys}
             widths = (local["enc_tokens"].shape[1], local["dec_inputs"].shape[1])
             new_shape = widths not in compiled
             if new_shape and compiled:
@@ -381,6 +436,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                         f"(step {ckpt.latest_step()}) is intact. Lower optim.lr or check the data.")
                 dt = time.perf_counter() - t_log
                 row = {k: m[k] for k in ("loss", "accuracy", "grad_norm", "lr")}
+                row.update({f"train/{k}": v for k, v in m.items() if k.startswith("region_")})
                 if n_log:
                     row.update(step_time_s=dt / n_log, examples_per_s=n_log * global_bs / dt)
                 for k, task in enumerate(TASKS):

@@ -458,3 +458,36 @@ def test_eval_batches_are_deterministic_and_padded(tokenizer, tmp_path):
     assert small["valid"].tolist() == [True, True, True, False] and small["image"].shape == (4, S, S, 3)
     halves = [ip.make_eval_batches(cfg, tokenizer, "val", process_index=p, process_count=2)[1] for p in range(2)]
     np.testing.assert_array_equal(np.concatenate([h["valid"] for h in halves]), [True, False, False, False])
+
+
+def test_region_targets_put_each_object_in_the_cell_of_its_centre(tokenizer):
+    rec = _record(boxes=[[1, 1, 5, 5], [13, 9, 23, 15], [2, 2, 4, 4]], labels=["cup", "bowl", "ball"], target=0)
+    t = ip.region_targets(rec, tokenizer, 2)  # 24x16 image, 2x2 grid: cells 12x8 px
+    assert t["region_words"].shape == (4, ip.REGION_WORDS) and t["region_bins"].shape == (4, 4)
+    # cup (centre 3,3) and ball (3,3 too) share cell 0: the one nearer the cell centre (6,4) is the
+    # cup (the same distance, first wins); bowl (18,12) is in cell 3; cells 1 and 2 are empty
+    np.testing.assert_array_equal(t["region_bins"][0], tk.box_to_bins([1, 1, 5, 5], 24, 16))
+    np.testing.assert_array_equal(t["region_bins"][3], tk.box_to_bins([13, 9, 23, 15], 24, 16))
+    assert (t["region_bins"][1:3] == -1).all() and (t["region_words"][1:3] == 0).all()
+    assert int(t["target_cell"]) == 0  # target 0, the cup
+    words = lambda cell: [int(i) for i in t["region_words"][cell] if i]  # noqa: E731
+    assert words(0) == tokenizer.encode("cup")[: ip.REGION_WORDS]
+    assert words(3) == tokenizer.encode("bowl")[: ip.REGION_WORDS]
+    # scene metadata with attributes (the tabletop world) gives 'colour category'
+    meta = {"scene": {"objects": [{"colour": "red", "category": "cup"}, {"colour": "blue", "category": "bowl"}]}}
+    assert ip.object_descriptions(_record(meta=meta)) == ["red cup", "blue bowl"]
+    assert ip.object_descriptions(_record()) == ["cup", "bowl"]
+
+
+def test_region_targets_are_added_only_with_region_heads(tokenizer):
+    c = _config(".", {"a": 1.0}, tasks={"guesser": 1.0, "caption": 1.0})
+    c.model.resnet_stages = 2  # grid = 32 / 8 = 4
+    assert "region_words" not in ip.expand_record(_record(), tokenizer, c, np.random.default_rng(0))[0]
+    c.model.region_heads = True
+    exs = ip.expand_record(_record(), tokenizer, c, np.random.default_rng(0))
+    assert len(exs) == 2 and all(e["region_bins"].shape == (16, 4) for e in exs)
+    assert (exs[0]["region_bins"][:, 0] >= 0).sum() == 2
+    # the Guesser's prompt singles out the target (bowl, centre (17, 9) of 24x16: cell row 2, col 2);
+    # a caption does not
+    by_task = {ip.TASKS[int(e["task_id"])]: int(e["target_cell"]) for e in exs}
+    assert by_task == {Task.GUESSER: 2 * 4 + 2, Task.CAPTION: -1}

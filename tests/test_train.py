@@ -148,3 +148,49 @@ def test_smooth_bin_init_is_smooth():
     cos = lambda a, b: float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))  # noqa: E731
     assert cos(bins[500], bins[501]) > 0.99 and cos(bins[500], bins[900]) < 0.5
     np.testing.assert_allclose(np.linalg.norm(bins, axis=-1), np.linalg.norm(bins[0]), rtol=1e-4)
+
+
+def test_region_losses_on_crafted_logits():
+    v, nb = 10, 20
+    words = jnp.array([[[3, 4], [0, 0]]])  # cell 0: two pieces; cell 1: none
+    bins = jnp.array([[[5, 6, 7, 8], [-1, -1, -1, -1]]])
+    word_logits = jnp.zeros((1, 2, v)).at[0, 0, 3].set(100.0).at[0, 1, 5].set(100.0)
+    bin_logits = jax.nn.one_hot(jnp.array([[[5, 6, 7, 9], [0, 0, 0, 0]]]), nb) * 100.0
+    target_logits = jnp.array([[0.0, 0.0]])  # the pointer: uniform over the two cells
+    out = train.region_losses(word_logits, bin_logits, target_logits, words, bins, jnp.array([1]), 0.0)
+    # cell 0 puts all mass on piece 3: loss (0 + 100) / 2 for the bag {3, 4}; cell 1 is not counted
+    np.testing.assert_allclose(float(out["word_loss"]), 50.0, rtol=1e-5)
+    assert float(out["word_acc"]) == 1.0
+    np.testing.assert_allclose(float(out["box_loss"]), 100.0 / 4, rtol=1e-5)  # one coordinate wrong
+    np.testing.assert_allclose(float(out["bin_err"]), 1.0 / 4)
+    np.testing.assert_allclose(float(out["target_loss"]), np.log(2.0), rtol=1e-5)
+    none = train.region_losses(word_logits, bin_logits, target_logits, words, bins, jnp.array([-1]), 0.0)
+    assert float(none["target_loss"]) == 0.0  # no example with a target cell: nothing counted
+
+
+def test_region_heads_train_and_leave_inference_unchanged():
+    config = tiny_config(data=1, fsdp=1)
+    config.model.region_heads = True
+    model = build_model(config.model)
+    tx, schedule = optim.make_optimizer(config.optim, 10)
+    state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))
+    assert "region_box_proj" in state.params
+    batch = next(synthetic_batches(1))
+    grid = 16 // 8
+    rng = np.random.default_rng(0)
+    batch["region_words"] = rng.integers(0, 1104, (8, grid * grid, 4)).astype(np.int32)
+    batch["region_bins"] = rng.integers(-1, 1000, (8, grid * grid, 4)).astype(np.int32)
+    batch["target_cell"] = rng.integers(-1, grid * grid, 8).astype(np.int32)
+    step = jax.jit(train.make_train_step(model, tx, schedule, config))
+    new, m = step(*step(state, batch)[:1], batch)  # two steps: the schedule's lr is 0 at step 0
+    assert np.isfinite(float(m["loss"]))
+    assert min(float(m[f"region_{k}_loss"]) for k in ("word", "box", "target")) > 0
+    g = np.abs(np.asarray(new.params["region_box_proj"]["kernel"]) - np.asarray(state.params["region_box_proj"]["kernel"]))
+    assert g.max() > 0  # the heads are trained
+    # the plain forward (inference) is the same model: same logits as forward_with_regions
+    args = (batch["image"], batch["enc_tokens"], batch["dec_inputs"])
+    plain = model.apply({"params": new.params}, *args)
+    logits, words, bins, target = model.apply({"params": new.params}, *args, method=model.forward_with_regions)
+    np.testing.assert_allclose(np.asarray(plain), np.asarray(logits), rtol=1e-5, atol=1e-5)
+    assert words.shape == (8, grid * grid, 1104) and bins.shape == (8, grid * grid, 4, 1000)
+    assert target.shape == (8, grid * grid)

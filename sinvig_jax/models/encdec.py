@@ -242,7 +242,8 @@ class EncoderDecoder(nn.Module):
         c = self.config
         dtype, param_dtype = jnp.dtype(c.dtype), jnp.dtype(c.param_dtype)
         self.resnet = ResNet(depth=c.resnet_depth, width=c.resnet_width,
-                             num_stages=c.resnet_stages, norm=c.norm, dtype=dtype,
+                             num_stages=c.resnet_stages, norm=c.norm,
+                             coord_channels=c.get("coord_channels", False), dtype=dtype,
                              param_dtype=param_dtype)
         init = nn.initializers.normal(c.d_model**-0.5)
         if c.get("smooth_bin_init", False):
@@ -251,6 +252,10 @@ class EncoderDecoder(nn.Module):
                                     embedding_init=init)
         self.encoder = Encoder(c, self.token_embed)
         self.decoder = Decoder(c, self.token_embed)
+        if c.get("region_heads", False):  # training-only dense grounding heads (`forward_with_regions`)
+            self.region_box_proj = nn.Dense(4 * c.d_model, dtype=dtype, param_dtype=param_dtype,
+                                            name="region_box_proj")
+            self.region_target_proj = nn.Dense(1, dtype=dtype, param_dtype=param_dtype, name="region_target_proj")
 
     def encode(self, images: jnp.ndarray, enc_tokens: jnp.ndarray, *, train: bool = False
                ) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -279,7 +284,40 @@ class EncoderDecoder(nn.Module):
     def __call__(self, images: jnp.ndarray, enc_tokens: jnp.ndarray, dec_inputs: jnp.ndarray,
                  *, train: bool = False) -> jnp.ndarray:
         enc_out, enc_mask = self.encode(images, enc_tokens, train=train)
+        if self.config.get("region_heads", False) and self.is_initializing():
+            self.region_logits(enc_out, images.shape[1])  # create the heads' params at init
         return self.decode(dec_inputs, enc_out, enc_mask, train=train)
+
+    def region_logits(self, enc_out: jnp.ndarray, image_size: int
+                      ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+        """Dense grounding heads on the encoder's image tokens (config.region_heads; training only).
+
+        -> (word_logits float32 [B, N, V] over the tied vocabulary: the words of the object
+        centred in each of the N grid cells; bin_logits float32 [B, N, 4, NUM_BINS]: that object's
+        x0 y0 x1 y1 location tokens; target_logits float32 [B, N]: which cell holds the centre of
+        the object the prompt is about, a pointer over the grid). Word logits use the embedding
+        itself, so an image token is pulled toward the embedding of the words that name its
+        object: the space the request's tokens live in. The pointer needs the encoder to match
+        the prompt's words (or region) to the image cells: the binding a Guesser trained from
+        scratch otherwise learns last.
+        """
+        n = (image_size // resnet_stride(self.config.resnet_stages)) ** 2
+        img = enc_out[:, :n]
+        embedding = self.token_embed.embedding.astype(img.dtype)
+        words = jnp.einsum("bnd,vd->bnv", img, embedding, preferred_element_type=jnp.float32)
+        b, _, d = img.shape
+        q = self.region_box_proj(img).reshape(b, n, 4, d)
+        bins = embedding[BIN_OFFSET:BIN_OFFSET + NUM_BINS]
+        target = self.region_target_proj(img)[..., 0].astype(jnp.float32)
+        return words, jnp.einsum("bncd,vd->bncv", q, bins, preferred_element_type=jnp.float32), target
+
+    def forward_with_regions(self, images: jnp.ndarray, enc_tokens: jnp.ndarray, dec_inputs: jnp.ndarray,
+                             *, train: bool = False) -> tuple[jnp.ndarray, ...]:
+        """`__call__` plus `region_logits` from the same encoder pass:
+        (logits, word_logits, bin_logits, target_logits)."""
+        enc_out, enc_mask = self.encode(images, enc_tokens, train=train)
+        return (self.decode(dec_inputs, enc_out, enc_mask, train=train),
+                *self.region_logits(enc_out, images.shape[1]))
 
 
 def build_model(model_config: ml_collections.ConfigDict) -> EncoderDecoder:
