@@ -4,6 +4,7 @@ variants by how soon the Guesser finds objects and reads the request.
   python benchmarks/grounding_probe.py --steps 1200 [--config configs/tabletop_tiny.py] [--config.k=v ...]
   python benchmarks/grounding_probe.py --steps 1000 --config.model.resnet_stages=2     # 8x8 image grid
   python benchmarks/grounding_probe.py --steps 1200 --detection_attributes             # "red star" labels
+  python benchmarks/grounding_probe.py --steps 800 --config.model.region_heads=True    # dense grounding heads
 
 Trains from scratch on the first --train records of the tabletop `refer` split (requests that alone
 pick the target; tasks guesser + detection, every example of each record kept in memory, batches drawn
@@ -18,6 +19,9 @@ the training ones and on the first --eval `val` dialogues:
   text_gap     Guesser loss (nats / target token, teacher-forced) with another example's prompt minus
                with its own: 0 for a Guesser that does not read the request
   image_gap    the same with another example's image
+
+With model.region_heads the step's region metrics (region_word_acc, region_bin_err, region_target_acc,
+losses; on the last training batch) are printed too.
 
 Not the trainer (no input pipeline, checkpoints or schedule of a real run); a probe of learning speed.
 """

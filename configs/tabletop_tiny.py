@@ -22,6 +22,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # and Gaussian soft targets over neighbouring bins (train.bin_label_sigma, in bins).
     c.model.smooth_bin_init = True
     c.model.image_pos = "bins"  # image grid positions start as the location tokens of the cell centres
+    # Dense grounding heads on the image tokens (training only): each cell's object words and box, and a
+    # pointer to the target's cell for prompts that single it out. From scratch the Guesser otherwise
+    # learns to read the image last; with them test MT-VG went 9.4% -> 22.2% (BENCHMARKS.md), at ~12%
+    # lower throughput.
+    c.model.region_heads = True
 
     c.tokenizer.path = "data/tabletop/tokenizer.model"
     c.tokenizer.vocab_size = 1536
@@ -46,7 +51,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.optim.schedule = "cosine"
     c.optim.warmup_frac = 0.03
 
-    c.train.total_steps = 3300  # 19 min 50 s alone on 2 CPU cores, compiles included (BENCHMARKS.md)
+    c.train.total_steps = 2950  # 19 min 47 s alone on 2 CPU cores, compiles included (BENCHMARKS.md)
     c.train.log_every = 25
     c.train.eval_every = 550
     c.train.eval_batches = 4

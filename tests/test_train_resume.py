@@ -65,13 +65,15 @@ def test_resume_matches_uninterrupted(runs):
     assert_resumed_exactly(runs)
 
 
-def test_resume_matches_uninterrupted_with_length_buckets(tiny_world, tmp_path_factory):
+def test_resume_matches_uninterrupted_with_length_buckets_and_region_heads(tiny_world, tmp_path_factory):
     cfg = tiny_train_config(tiny_world, total_steps=8, log_every=1, ckpt_every=4, eval_every=0)
     # windows of 3 batches: the step-4 checkpoint is one batch into the second window
     cfg.data.update(length_buckets=(32, 48), dec_length_buckets=(8,), bucket_window=3)
+    cfg.model.region_heads = True  # as configs/tabletop_tiny.py: region targets through the pipeline
     bucketed = full_and_resumed(cfg, tmp_path_factory)
     assert_resumed_exactly(bucketed)
     rows = read_jsonl(os.path.join(bucketed[1], "metrics.jsonl"))
+    assert all(r["train/region_word_loss"] > 0 for r in rows if "loss" in r)
     shapes = [r["compiled_shapes"] for r in rows if "compiled_shapes" in r]
     assert shapes[0] == 1 and shapes[-1] > 1  # several batch widths, each compiled once
     assert any("examples_per_s" in r for r in rows)

@@ -1,0 +1,107 @@
+"""CNN probe: how fast the model's ResNet alone learns what is in each image-grid cell.
+
+  python benchmarks/cnn_probe.py --steps 800                      # the tabletop_tiny ResNet (64 px, 4x4 grid)
+  python benchmarks/cnn_probe.py --steps 800 --coord_channels     # with CoordConv input planes
+  python benchmarks/cnn_probe.py --steps 800 --stages 2           # 8x8 grid
+  python benchmarks/cnn_probe.py --steps 800 --image_size 96      # 6x6 grid
+
+Trains the ResNet (depth 18, --width, --stages, GroupNorm) with a per-cell head (Dense 128 + GELU, then
+a colour-word classifier and four 1000-way location-bin classifiers) on the first --records records
+of the tabletop `refer` split, targets from `input_pipeline.region_targets` (the object whose box
+centre is in the cell), AdamW --lr, batch 32, Gaussian bin targets of std 10 bins. Prints the colour
+accuracy and the mean absolute bin error (of 1000 bins across the image) on the training batch every
+100 steps. No transformer and no language: it separates "the image features carry the objects"
+from "the model binds the request to them" (benchmarks/grounding_probe.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import flax.linen as nn  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+
+from data_pipelines.records import RecordReader  # noqa: E402
+from sinvig_jax import tokenizer as tk  # noqa: E402
+from sinvig_jax.input_pipeline import _record_image, region_targets  # noqa: E402
+from sinvig_jax.models.resnet import ResNet, resnet_stride  # noqa: E402
+
+
+class CellProbe(nn.Module):
+    width: int
+    stages: int
+    coord_channels: bool
+    vocab: int
+
+    @nn.compact
+    def __call__(self, x):
+        f = ResNet(18, self.width, self.stages, coord_channels=self.coord_channels)(x, train=True)
+        b, h, w, _ = f.shape
+        hid = nn.gelu(nn.Dense(128)(f.reshape(b, h * w, -1)))
+        return nn.Dense(self.vocab)(hid), nn.Dense(4 * 1000)(hid).reshape(b, h * w, 4, 1000)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default="data/tabletop")
+    p.add_argument("--tokenizer", default="data/tabletop/tokenizer.model")
+    p.add_argument("--records", type=int, default=3000)
+    p.add_argument("--steps", type=int, default=800)
+    p.add_argument("--image_size", type=int, default=64)
+    p.add_argument("--stages", type=int, default=3)
+    p.add_argument("--width", type=int, default=16)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--coord_channels", action="store_true")
+    a = p.parse_args(argv)
+    tok = tk.Tokenizer.load(a.tokenizer)
+    grid = a.image_size // resnet_stride(a.stages)
+    reader = RecordReader(os.path.join(a.data, "refer.arrayrecord"))
+    recs = [reader[i] for i in range(min(a.records, len(reader)))]
+    images = np.stack([_record_image(r, a.image_size) for r in recs])
+    targets = [region_targets(r, tok, grid) for r in recs]
+    colour = np.stack([t["region_words"][:, 0] for t in targets])  # first piece: the colour word
+    bins = np.stack([t["region_bins"] for t in targets])
+
+    model = CellProbe(a.width, a.stages, a.coord_channels, tok.vocab_size)
+    params = model.init(jax.random.key(0), images[:2])["params"]
+    tx = optax.adamw(a.lr)
+    opt = tx.init(params)
+    kernel = jnp.arange(1000)
+
+    def loss_fn(params, x, c, b):
+        word_logits, bin_logits = model.apply({"params": params}, x)
+        has = c > 0
+        word = (optax.softmax_cross_entropy_with_integer_labels(word_logits, c) * has).sum() / has.sum()
+        on = b >= 0
+        dist = jnp.exp(-0.5 * ((kernel - jnp.maximum(b, 0)[..., None]) / 10.0) ** 2)
+        box = (optax.softmax_cross_entropy(bin_logits, dist / dist.sum(-1, keepdims=True)) * on).sum() / on.sum()
+        acc = ((word_logits.argmax(-1) == c) * has).sum() / has.sum()
+        err = (jnp.abs(bin_logits.argmax(-1) - jnp.maximum(b, 0)) * on).sum() / on.sum()
+        return word + box, (acc, err)
+
+    @jax.jit
+    def step(params, opt, x, c, b):
+        (loss, (acc, err)), g = jax.value_and_grad(loss_fn, has_aux=True)(params, x, c, b)
+        updates, opt = tx.update(g, opt, params)
+        return optax.apply_updates(params, updates), opt, loss, acc, err
+
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for s in range(1, a.steps + 1):
+        i = rng.integers(0, len(recs), 32)
+        params, opt, loss, acc, err = step(params, opt, images[i], colour[i], bins[i])
+        if s % 100 == 0 or s == a.steps:
+            print(f"step {s}  {time.perf_counter() - t0:.0f} s  loss {float(loss):.3f}  colour acc "
+                  f"{float(acc):.3f}  bin error {float(err):.1f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
