@@ -31,7 +31,7 @@ import optax  # noqa: E402
 
 from data_pipelines.records import RecordReader  # noqa: E402
 from sinvig_jax import tokenizer as tk  # noqa: E402
-from sinvig_jax.input_pipeline import _record_image, region_targets  # noqa: E402
+from sinvig_jax.input_pipeline import preprocess_image, region_targets  # noqa: E402
 from sinvig_jax.models.resnet import ResNet, resnet_stride  # noqa: E402
 
 
@@ -65,7 +65,7 @@ def main(argv=None) -> None:
     grid = a.image_size // resnet_stride(a.stages)
     reader = RecordReader(os.path.join(a.data, "refer.arrayrecord"))
     recs = [reader[i] for i in range(min(a.records, len(reader)))]
-    images = np.stack([_record_image(r, a.image_size) for r in recs])
+    images = np.stack([preprocess_image(r.image, a.image_size) for r in recs])
     targets = [region_targets(r, tok, grid) for r in recs]
     colour = np.stack([t["region_words"][:, 0] for t in targets])  # first piece: the colour word
     bins = np.stack([t["region_bins"] for t in targets])

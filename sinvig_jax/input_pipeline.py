@@ -284,10 +284,14 @@ def object_descriptions(record: rec_lib.Record) -> list[str]:
     return [str(x) for x in record.labels] if len(record.labels) == len(record.boxes) else [""] * len(record.boxes)
 
 
+def _centre(box, record: rec_lib.Record, grid: int) -> tuple[float, float]:
+    """A pixel box's centre (x, y) in grid-cell units."""
+    return (box[0] + box[2]) / 2 / record.width * grid, (box[1] + box[3]) / 2 / record.height * grid
+
+
 def _cell(box, record: rec_lib.Record, grid: int) -> int:
     """Row-major grid cell of a pixel box's centre."""
-    cx = (box[0] + box[2]) / 2 / record.width * grid
-    cy = (box[1] + box[3]) / 2 / record.height * grid
+    cx, cy = _centre(box, record, grid)
     return min(max(int(cy), 0), grid - 1) * grid + min(max(int(cx), 0), grid - 1)
 
 
@@ -310,8 +314,7 @@ def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
     best = np.full(n, np.inf)
     for box, desc in zip(np.asarray(record.boxes, np.float64).reshape(-1, 4), object_descriptions(record)):
         cell = _cell(box, record, grid)
-        cx = (box[0] + box[2]) / 2 / record.width * grid
-        cy = (box[1] + box[3]) / 2 / record.height * grid
+        cx, cy = _centre(box, record, grid)
         d = (cx - cell % grid - 0.5) ** 2 + (cy - cell // grid - 0.5) ** 2
         if d >= best[cell]:
             continue

@@ -90,13 +90,18 @@ class TrainState:
         return dataclasses.asdict(self)
 
 
+def gaussian_bins(bins: jax.Array, num_bins: int, sigma: float, offset: int = 0) -> jax.Array:
+    """[..., num_bins] normalised Gaussians (std `sigma` bins) centred on `bins - offset`."""
+    ids = jnp.arange(num_bins)
+    dist = jnp.exp(-0.5 * ((ids - (bins - offset)[..., None]) / sigma) ** 2)
+    return dist / jnp.maximum(dist.sum(-1, keepdims=True), 1e-9)
+
+
 def bin_soft_targets(targets: jax.Array, vocab: int, sigma: float) -> jax.Array:
     """Target distributions [B,T,V]: for location-token targets a Gaussian over neighbouring bins
     (std `sigma` bins), one-hot for every other token."""
-    ids = jnp.arange(vocab)
-    is_bin_id = (ids >= BIN_OFFSET) & (ids < BIN_OFFSET + NUM_BINS)
-    dist = jnp.exp(-0.5 * ((ids[None, None, :] - targets[..., None]) / sigma) ** 2) * is_bin_id
-    dist = dist / jnp.maximum(dist.sum(-1, keepdims=True), 1e-9)
+    dist = gaussian_bins(targets, NUM_BINS, sigma, offset=BIN_OFFSET)
+    dist = jnp.pad(dist, [(0, 0)] * (dist.ndim - 1) + [(BIN_OFFSET, vocab - BIN_OFFSET - NUM_BINS)])
     onehot = jax.nn.one_hot(targets, vocab, dtype=jnp.float32)
     target_is_bin = (targets >= BIN_OFFSET) & (targets < BIN_OFFSET + NUM_BINS)
     return jnp.where(target_is_bin[..., None], dist, onehot)
@@ -145,9 +150,7 @@ def region_losses(word_logits: jax.Array, bin_logits: jax.Array, target_logits: 
     bmask = (bins >= 0).astype(jnp.float32)  # [B,N,4]
     t = jnp.maximum(bins, 0)
     if bin_sigma > 0:
-        ids = jnp.arange(num_bins)
-        dist = jnp.exp(-0.5 * ((ids - t[..., None]) / bin_sigma) ** 2)
-        dist = dist / dist.sum(-1, keepdims=True)
+        dist = gaussian_bins(t, num_bins, bin_sigma)
     else:
         dist = jax.nn.one_hot(t, num_bins, dtype=jnp.float32)
     box_ce = optax.softmax_cross_entropy(bin_logits.astype(jnp.float32), dist) * bmask
