@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sinvig_jax import config_lib, optim, train
+from sinvig_jax.input_pipeline import REGION_WORDS, image_grid
 from sinvig_jax.models import build_model
 
 
@@ -64,6 +65,12 @@ def main(argv=None) -> int:
              "dec_inputs": rng.integers(4, V, (bs, dec_len)).astype(np.int32),
              "dec_targets": rng.integers(4, V, (bs, dec_len)).astype(np.int32),
              "task_id": np.zeros(bs, np.int32)}
+    if m.get("region_heads", False):  # the region heads' targets (input_pipeline.region_targets)
+        n = image_grid(m) ** 2
+        objects = rng.random((bs, n)) < 0.3
+        batch["region_words"] = np.where(objects[..., None], rng.integers(4, V, (bs, n, REGION_WORDS)), 0).astype(np.int32)
+        batch["region_bins"] = np.where(objects[..., None], rng.integers(0, 1000, (bs, n, 4)), -1).astype(np.int32)
+        batch["target_cell"] = rng.integers(0, n, bs).astype(np.int32)
     t = time.perf_counter()
     compiled = step.lower(state, batch).compile()
     compile_s = time.perf_counter() - t

@@ -31,7 +31,8 @@ import optax  # noqa: E402
 
 from data_pipelines.records import RecordReader  # noqa: E402
 from sinvig_jax import tokenizer as tk  # noqa: E402
-from sinvig_jax.input_pipeline import preprocess_image, region_targets  # noqa: E402
+from data_pipelines.tabletop.vocab import CATEGORIES  # noqa: E402
+from sinvig_jax.input_pipeline import _cell, _centre, preprocess_image, region_targets  # noqa: E402
 from sinvig_jax.models.resnet import ResNet, resnet_stride  # noqa: E402
 
 
@@ -40,13 +41,15 @@ class CellProbe(nn.Module):
     stages: int
     coord_channels: bool
     vocab: int
+    groups: int = 32
 
     @nn.compact
     def __call__(self, x):
-        f = ResNet(18, self.width, self.stages, coord_channels=self.coord_channels)(x, train=True)
+        f = ResNet(18, self.width, self.stages, groups=self.groups, coord_channels=self.coord_channels)(x, train=True)
         b, h, w, _ = f.shape
         hid = nn.gelu(nn.Dense(128)(f.reshape(b, h * w, -1)))
-        return nn.Dense(self.vocab)(hid), nn.Dense(4 * 1000)(hid).reshape(b, h * w, 4, 1000)
+        return (nn.Dense(self.vocab)(hid), nn.Dense(len(CATEGORIES) + 1)(hid),
+                nn.Dense(4 * 1000)(hid).reshape(b, h * w, 4, 1000))
 
 
 def main(argv=None) -> None:
@@ -60,47 +63,79 @@ def main(argv=None) -> None:
     p.add_argument("--width", type=int, default=16)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--coord_channels", action="store_true")
+    p.add_argument("--groups", type=int, default=32, help="GroupNorm groups at most (gcd with the channels)")
+    p.add_argument("--heldout", type=int, default=500, help="records after --records, scored every 100 steps")
     a = p.parse_args(argv)
     tok = tk.Tokenizer.load(a.tokenizer)
     grid = a.image_size // resnet_stride(a.stages)
     reader = RecordReader(os.path.join(a.data, "refer.arrayrecord"))
-    recs = [reader[i] for i in range(min(a.records, len(reader)))]
+    recs = [reader[i] for i in range(min(a.records + a.heldout, len(reader)))]
     images = np.stack([preprocess_image(r.image, a.image_size) for r in recs])
     targets = [region_targets(r, tok, grid) for r in recs]
     colour = np.stack([t["region_words"][:, 0] for t in targets])  # first piece: the colour word
+    category = np.stack([cell_categories(r, grid) for r in recs])
     bins = np.stack([t["region_bins"] for t in targets])
+    n_train = min(a.records, len(recs) - 1)
+    held = np.arange(n_train, len(recs))
 
-    model = CellProbe(a.width, a.stages, a.coord_channels, tok.vocab_size)
+    model = CellProbe(a.width, a.stages, a.coord_channels, tok.vocab_size, a.groups)
     params = model.init(jax.random.key(0), images[:2])["params"]
     tx = optax.adamw(a.lr)
     opt = tx.init(params)
     kernel = jnp.arange(1000)
 
-    def loss_fn(params, x, c, b):
-        word_logits, bin_logits = model.apply({"params": params}, x)
+    def loss_fn(params, x, c, k, b):
+        word_logits, cat_logits, bin_logits = model.apply({"params": params}, x)
         has = c > 0
         word = (optax.softmax_cross_entropy_with_integer_labels(word_logits, c) * has).sum() / has.sum()
+        cat = (optax.softmax_cross_entropy_with_integer_labels(cat_logits, k) * has).sum() / has.sum()
         on = b >= 0
         dist = jnp.exp(-0.5 * ((kernel - jnp.maximum(b, 0)[..., None]) / 10.0) ** 2)
         box = (optax.softmax_cross_entropy(bin_logits, dist / dist.sum(-1, keepdims=True)) * on).sum() / on.sum()
         acc = ((word_logits.argmax(-1) == c) * has).sum() / has.sum()
+        cat_acc = ((cat_logits.argmax(-1) == k) * has).sum() / has.sum()
         err = (jnp.abs(bin_logits.argmax(-1) - jnp.maximum(b, 0)) * on).sum() / on.sum()
-        return word + box, (acc, err)
+        return word + cat + box, (acc, cat_acc, err)
 
     @jax.jit
-    def step(params, opt, x, c, b):
-        (loss, (acc, err)), g = jax.value_and_grad(loss_fn, has_aux=True)(params, x, c, b)
+    def step(params, opt, x, c, k, b):
+        (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(params, x, c, k, b)
         updates, opt = tx.update(g, opt, params)
-        return optax.apply_updates(params, updates), opt, loss, acc, err
+        return optax.apply_updates(params, updates), opt, loss, aux
+
+    score = jax.jit(lambda params, x, c, k, b: loss_fn(params, x, c, k, b)[1])
+
+    def heldout(params):
+        out = np.array([score(params, images[j], colour[j], category[j], bins[j])
+                        for j in np.array_split(held, max(1, len(held) // 32))])
+        return out.mean(0)
 
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
     for s in range(1, a.steps + 1):
-        i = rng.integers(0, len(recs), 32)
-        params, opt, loss, acc, err = step(params, opt, images[i], colour[i], bins[i])
+        i = rng.integers(0, n_train, 32)
+        params, opt, loss, (acc, cat_acc, err) = step(params, opt, images[i], colour[i], category[i], bins[i])
         if s % 100 == 0 or s == a.steps:
-            print(f"step {s}  {time.perf_counter() - t0:.0f} s  loss {float(loss):.3f}  colour acc "
-                  f"{float(acc):.3f}  bin error {float(err):.1f}", flush=True)
+            h = heldout(params)
+            print(f"step {s}  {time.perf_counter() - t0:.0f} s  loss {float(loss):.3f}  train batch: colour acc "
+                  f"{float(acc):.3f}  category acc {float(cat_acc):.3f}  bin error {float(err):.1f} | "
+                  f"held-out: colour {h[0]:.3f}  category {h[1]:.3f}  bin error {h[2]:.1f}", flush=True)
+
+
+def cell_categories(record, grid: int) -> np.ndarray:
+    """Per-cell category index (1-based; 0 = no object), by the same rule as region_targets: the box
+    centre's cell, the object nearest the cell centre winning."""
+    names = list(CATEGORIES)
+    out = np.zeros(grid * grid, np.int32)
+    best = np.full(grid * grid, np.inf)
+    objects = record.meta["scene"]["objects"]
+    for box, obj in zip(np.asarray(record.boxes, np.float64).reshape(-1, 4), objects):
+        cell = _cell(box, record, grid)
+        cx, cy = _centre(box, record, grid)
+        d = (cx - cell % grid - 0.5) ** 2 + (cy - cell // grid - 0.5) ** 2
+        if d < best[cell]:
+            best[cell], out[cell] = d, names.index(obj["category"]) + 1
+    return out
 
 
 if __name__ == "__main__":

@@ -281,11 +281,29 @@ def render_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
             lines.append(f"| {title} | {_pct(v['success_rate'])} | {_pct(v['success_rate_with_turns'])} | "
                          f"{v['mean_iou']:.3f} | {note} |")
         lines.append("")
+    if sec.get("mt_vg", {}).get("by_clue"):
+        lines += clue_table(sec["mt_vg"], (base or {}).get("no_dialogue"))
     if "hri" in sec:
         lines += ["## HRI bench (scripted users)", "", sec["hri"]["table_md"], ""]
     if result.get("crossval"):
         lines += ["## Cross-validation (paper Table 3 layout)", "", result["crossval"]["table_md"], ""]
     return "\n".join(lines)
+
+
+def clue_table(mt_vg: dict[str, Any], no_dialogue: dict[str, Any] | None) -> list[str]:
+    """Markdown lines: MT-VG (and the request-only Guesser) split by `grounding.clue_breakdown`."""
+    other = (no_dialogue or {}).get("by_clue") or {}
+    lines = ["## MT-VG by what the Guesser needed (tabletop metadata)", "",
+             "`initial_candidates`: objects the request fits (1: the request alone decides); `deciding_clue`: "
+             "the topic of the first turn that leaves one candidate.", "",
+             "| split | group | n | MT-VG SR | request-only SR | on the target, of boxes on an object |",
+             "|:---|:---|---:|:---:|:---:|:---:|"]
+    for split, groups in mt_vg["by_clue"].items():
+        for g, v in groups.items():
+            nd = other.get(split, {}).get(g)
+            lines.append(f"| {split} | {g} | {v['n']} | {_pct(v['success_rate'])} | "
+                         f"{_pct(nd['success_rate']) if nd else '-'} | {_pct(v['target_given_object'])} |")
+    return lines + [""]
 
 
 CROSSVAL_COLUMNS = (("Roles", ("Questioner", "Guesser", "Oracle")), ("IVG", ("SR", "turns")))

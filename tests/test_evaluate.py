@@ -280,3 +280,27 @@ def test_summarize_boxes_splits_finding_objects_from_choosing_the_target(world):
     assert s["object_hit_rate"] == pytest.approx(2 / 3)  # the third box is on nothing
     assert s["target_given_object"] == pytest.approx(1 / 2)  # one of the two on an object is the target
     assert s["chance_given_object"] == pytest.approx(np.mean([1 / len(r.boxes) for r in recs]))
+
+
+def test_clue_breakdown_groups_by_candidates_mode_and_deciding_turn(world):
+    data = ecommon.EvalData.load(world["data"], "test")
+    metas = [r.meta for r in data.records]
+    hit = np.asarray([i % 2 == 0 for i in range(len(data))])
+    on_object = hit | np.asarray([i % 3 == 0 for i in range(len(data))])
+    b = grounding.clue_breakdown(hit, on_object, data)
+    assert set(b) == {"initial_candidates", "request_mode", "deciding_clue"}
+    for split, groups in b.items():
+        assert sum(g["n"] for g in groups.values()) == len(data), split
+    # 'request' is exactly the records whose request fits one object, and its rate is theirs.
+    single = np.asarray([len(m["candidates0"]) == 1 for m in metas])
+    assert b["deciding_clue"]["request"]["n"] == single.sum() == b["initial_candidates"]["1"]["n"]
+    assert b["deciding_clue"]["request"]["success_rate"] == pytest.approx(hit[single].mean())
+    on = single & on_object
+    assert b["deciding_clue"]["request"]["target_given_object"] == pytest.approx(hit[on].mean())
+    # a turn that leaves one candidate names the clue
+    m = {"candidates0": [1, 2, 3], "dialogue": [{"topic": "colour", "n_after": 2}, {"topic": "order", "n_after": 1}]}
+    assert grounding.deciding_clue(m) == "order"
+    assert grounding.deciding_clue({**m, "dialogue": m["dialogue"][:1]}) == "unresolved"
+    # records without tabletop metadata get no breakdown
+    plain = ecommon.EvalData([dataclasses.replace(data.records[0], meta={})], split="test")
+    assert grounding.clue_breakdown(hit[:1], on_object[:1], plain) is None

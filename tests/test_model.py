@@ -7,6 +7,7 @@ jax.eval_shape (no weights allocated).
 
 from __future__ import annotations
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -344,3 +345,43 @@ def test_coord_planes_and_coord_channels():
     coord = jax.eval_shape(ResNet(depth=18, width=8, num_stages=2, coord_channels=True).init, jax.random.key(0), x)
     assert plain["params"]["stem_conv"]["kernel"].shape[2] == 3
     assert coord["params"]["stem_conv"]["kernel"].shape[2] == 5  # RGB + x + y
+
+
+def test_group_norm_groups_follow_gcd_with_channels():
+    """`groups` caps GroupNorm's groups at gcd(groups, channels): at width 16 the default 32 is one
+    channel per group (instance norm); groups=1 normalises all channels together (layer norm)."""
+    from sinvig_jax.models.resnet import norm_layer
+
+    class Norm(nn.Module):
+        groups: int
+
+        @nn.compact
+        def __call__(self, x):
+            return norm_layer("group", "n", x, train=True, dtype=jnp.float32, param_dtype=jnp.float32,
+                              groups=self.groups)
+
+    x = jax.random.normal(jax.random.key(0), (2, 4, 4, 16)) * jnp.arange(1, 17)  # channel scales differ
+    y32 = np.asarray(Norm(32).apply(Norm(32).init(jax.random.key(1), x), x))
+    y16 = np.asarray(Norm(16).apply(Norm(16).init(jax.random.key(1), x), x))
+    y1 = np.asarray(Norm(1).apply(Norm(1).init(jax.random.key(1), x), x))
+    np.testing.assert_allclose(y32, y16, atol=1e-6)  # gcd(32, 16) = 16 groups
+    np.testing.assert_allclose(y32.std(axis=(1, 2)), 1.0, atol=1e-2)  # per channel
+    assert not np.allclose(y1.std(axis=(1, 2)), 1.0, atol=0.1)  # one group keeps the channel scales
+    np.testing.assert_allclose(y1.reshape(2, -1).std(-1), 1.0, atol=1e-2)
+    cfg = get_model_config("tabletop_tiny")
+    assert cfg.norm_groups == 32
+
+
+@pytest.mark.parametrize("variant,size,stages", [("tabletop_tiny", 64, 3), ("tabletop_tiny", 96, 3),
+                                                 ("tabletop_tiny", 64, 2), ("huge", 512, 3)])
+def test_input_pipeline_image_grid_matches_the_model(variant, size, stages):
+    """The input pipeline restates the grid side without JAX (grain workers); it must agree with the
+    model's, or the region targets would index the wrong image tokens."""
+    from sinvig_jax.input_pipeline import image_grid
+
+    cfg = get_model_config(variant)
+    cfg.image_size, cfg.resnet_stages = size, stages
+    x = jax.ShapeDtypeStruct((1, size, size, 3), jnp.float32)
+    feats = jax.eval_shape(lambda v, im: ResNet(depth=18, width=8, num_stages=stages).apply(v, im),
+                           jax.eval_shape(ResNet(depth=18, width=8, num_stages=stages).init, jax.random.key(0), x), x)
+    assert feats.shape[1] == feats.shape[2] == image_grid(cfg) == size // resnet_stride(stages)

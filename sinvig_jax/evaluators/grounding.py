@@ -12,7 +12,8 @@
   (`meta.candidates0`): a Guesser that understood the request perfectly but asked nothing.
 
 Each reports the success rate on all records and on the records whose dialogue has >= 1 turn (where
-asking was needed), and the mean IoU.
+asking was needed), and the mean IoU. On tabletop records each also carries `by_clue` (see
+`clue_breakdown`): the success rate split by what the scene and dialogue asked of the Guesser.
 """
 
 from __future__ import annotations
@@ -52,7 +53,45 @@ def summarize_boxes(pred: np.ndarray, data: EvalData) -> dict[str, Any]:
             "object_hit_rate": float(on_object.mean()) if n else None,
             "target_given_object": float(hit[on_object].mean()) if on_object.any() else None,
             "chance_given_object": float(np.mean([1.0 / len(r.boxes) for r in data.records])) if n else None,
+            "by_clue": clue_breakdown(hit, on_object, data),
             "_iou": iou}
+
+
+def deciding_clue(meta: dict[str, Any]) -> str:
+    """What singled the target out in a tabletop dialogue: 'request' when the initial request
+    already fits one object, else the topic of the first turn that left one candidate ('colour',
+    'order', 'near', 'size', 'hpos', 'vpos', 'side', 'category', 'between'), or 'unresolved'."""
+    if len(meta["candidates0"]) == 1:
+        return "request"
+    for turn in meta["dialogue"]:
+        if turn["n_after"] == 1:
+            return str(turn["topic"])
+    return "unresolved"
+
+
+def clue_breakdown(hit: np.ndarray, on_object: np.ndarray, data: EvalData) -> dict[str, Any] | None:
+    """Success split by the tabletop metadata (None for other records): by the number of objects
+    the initial request fits (`candidates0`: 1 = the request alone decides), by the request's mode
+    (attribute description, gesture, ordinal selector, affordance) and by `deciding_clue`. Each
+    group: n, success rate, and the share of boxes on some object that are on the target."""
+    metas = [r.meta for r in data.records]
+    if not metas or not all(isinstance(m, dict) and m.get("world") == "tabletop" and "candidates0" in m
+                            and "dialogue" in m for m in metas):
+        return None
+    keys = {"initial_candidates": [str(min(len(m["candidates0"]), 4)).replace("4", "4+") for m in metas],
+            "request_mode": [str(m.get("mode", "?")) for m in metas],
+            "deciding_clue": [deciding_clue(m) for m in metas]}
+    out: dict[str, Any] = {}
+    for name, labels in keys.items():
+        labels = np.asarray(labels)
+        groups = {}
+        for g in sorted(set(labels.tolist())):
+            sel = labels == g
+            on = sel & on_object
+            groups[g] = {"n": int(sel.sum()), "success_rate": float(hit[sel].mean()),
+                         "target_given_object": float(hit[on].mean()) if on.any() else None}
+        out[name] = groups
+    return out
 
 
 def guesser_boxes(role: Role, data: EvalData, *, dialogue: bool, beam_size: int, batch_size: int,

@@ -49,12 +49,14 @@ def resnet_stride(num_stages: int) -> int:
 
 
 def norm_layer(kind: str, name: str, x: jnp.ndarray, *, train: bool, dtype: Any,
-               param_dtype: Any, zero_init: bool = False) -> jnp.ndarray:
+               param_dtype: Any, zero_init: bool = False, groups: int = 32) -> jnp.ndarray:
     """Applies the configured normalisation over the channel (last) axis (call inside a
-    compact method: the layer becomes a child `name` of the calling module)."""
+    compact method: the layer becomes a child `name` of the calling module). GroupNorm uses
+    gcd(groups, channels) groups: 32 as in Wu & He at standard widths; at width 16 that is one
+    channel per group (instance norm), hence `groups` for narrow backbones."""
     scale_init = nn.initializers.zeros if zero_init else nn.initializers.ones
     if kind == "group":
-        groups = math.gcd(32, x.shape[-1])  # 32 groups when the width allows it
+        groups = math.gcd(groups, x.shape[-1])
         return nn.GroupNorm(num_groups=groups, epsilon=1e-5, scale_init=scale_init, dtype=dtype,
                             param_dtype=param_dtype, name=name)(x)
     if kind in ("batch", "frozen_batch"):
@@ -74,7 +76,7 @@ def _conv_and_norm(block: nn.Module, train: bool):
 
     def norm(name: str, y: jnp.ndarray, zero_init: bool = False) -> jnp.ndarray:
         return norm_layer(block.norm, name, y, train=train, dtype=block.dtype,
-                          param_dtype=block.param_dtype, zero_init=zero_init)
+                          param_dtype=block.param_dtype, zero_init=zero_init, groups=block.groups)
 
     return conv, norm
 
@@ -85,6 +87,7 @@ class BasicBlock(nn.Module):
     features: int
     strides: int = 1
     norm: str = "group"
+    groups: int = 32
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 
@@ -105,6 +108,7 @@ class BottleneckBlock(nn.Module):
     features: int
     strides: int = 1
     norm: str = "group"
+    groups: int = 32
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 
@@ -142,6 +146,7 @@ class ResNet(nn.Module):
     width: int = 64
     num_stages: int = 4
     norm: str = "group"
+    groups: int = 32  # GroupNorm groups at most (gcd with the channels)
     coord_channels: bool = False  # CoordConv: append x and y planes in [-1, 1] to the input
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
@@ -160,12 +165,12 @@ class ResNet(nn.Module):
         x = nn.Conv(self.width, (7, 7), (2, 2), padding=[(3, 3), (3, 3)], use_bias=False,
                     dtype=self.dtype, param_dtype=self.param_dtype, name="stem_conv")(x)
         x = nn.relu(norm_layer(self.norm, "stem_norm", x, train=train, dtype=self.dtype,
-                               param_dtype=self.param_dtype))
+                               param_dtype=self.param_dtype, groups=self.groups))
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=[(1, 1), (1, 1)])
         for stage in range(self.num_stages):
             for i in range(counts[stage]):
                 strides = 2 if (stage > 0 and i == 0) else 1
                 x = block_cls(self.width * 2**stage, strides=strides, norm=self.norm,
-                              dtype=self.dtype, param_dtype=self.param_dtype,
+                              groups=self.groups, dtype=self.dtype, param_dtype=self.param_dtype,
                               name=f"stage{stage + 1}_block{i + 1}")(x, train=train)
         return x

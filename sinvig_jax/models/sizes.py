@@ -55,6 +55,7 @@ def _base() -> ml_collections.ConfigDict:
     c.resnet_width = 64
     c.resnet_stages = 3
     c.norm = "group"  # 'group' | 'batch' | 'frozen_batch' (see module docstring)
+    c.norm_groups = 32  # GroupNorm groups at most: gcd(norm_groups, channels) (models/resnet.py)
     c.image_size = 256
     c.max_enc_text_len = 512
     c.max_dec_len = 256
