@@ -263,6 +263,11 @@ def render_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
             s = sec[name]
             notes.append(f"- {name}: {s['n']} games, SR {_pct(s['success_rate'])}, mean turns "
                          f"{s['mean_turns']:.2f}, {s['description']}.")
+            sva = s.get("stop_vs_ambiguity")
+            if sva:
+                notes.append("  - stop predictor: " + "; ".join(
+                    f"{k} requests ({v['n']}): first p_yes {v['first_p_yes']:.2f}, asked in {_pct(v['asked'])}%, "
+                    f"SR {_pct(v['success_rate'])}" for k, v in sva.items() if v["n"]))
     for name, why in unav.items():
         notes.append(f"- {name}: n/a ({why})")
     lines += notes + [""]

@@ -113,6 +113,11 @@ def test_end_to_end_writes_json_and_markdown_with_all_sections(world, tmp_path):
         assert len(lines) == N_TEST
         assert {"request", "dialogue", "final_box", "target_box", "iou", "success"} <= set(lines[0])
         assert all(len(e["dialogue"]) == e["num_turns"] for e in lines)
+        sva = g["stop_vs_ambiguity"]  # tabletop records: the stopper split by the request's ambiguity
+        assert sva["unambiguous"]["n"] + sva["ambiguous"]["n"] == N_TEST
+        assert sum(e["initial_candidates"] > 1 for e in lines) == sva["ambiguous"]["n"]
+    assert res["sections"]["mt_vg"]["by_clue"]["initial_candidates"]
+    assert "## MT-VG by what the Guesser needed" in open(os.path.splitext(out)[0] + ".md", encoding="utf-8").read()
     assert {"no_dialogue", "random_box", "random_object", "random_candidate"} <= set(res["sections"]["baselines"])
     md = open(os.path.splitext(out)[0] + ".md", encoding="utf-8").read()
     assert res["command"].startswith("python -m sinvig_jax.evaluate --checkpoint") and res["command"] in md
@@ -304,3 +309,17 @@ def test_clue_breakdown_groups_by_candidates_mode_and_deciding_turn(world):
     # records without tabletop metadata get no breakdown
     plain = ecommon.EvalData([dataclasses.replace(data.records[0], meta={})], split="test")
     assert grounding.clue_breakdown(hit[:1], on_object[:1], plain) is None
+
+
+def test_stop_vs_ambiguity_on_crafted_games():
+    from sinvig_jax.evaluators.games import stop_vs_ambiguity
+
+    def game(cands, probs, turns, ok):
+        return {"initial_candidates": cands, "stop_probs": probs, "num_turns": turns, "success": ok}
+
+    entries = [game(1, [0.9], 0, True), game(1, [0.3, 0.8], 1, False), game(3, [0.2, 0.6], 1, True),
+               game(2, [0.7], 0, False), {"stop_probs": [0.5], "num_turns": 0, "success": False}]  # no metadata
+    s = stop_vs_ambiguity(entries)
+    assert s["unambiguous"] == {"n": 2, "first_p_yes": pytest.approx(0.6), "asked": 0.5, "success_rate": 0.5}
+    assert s["ambiguous"] == {"n": 2, "first_p_yes": pytest.approx(0.45), "asked": 0.5, "success_rate": 0.5}
+    assert stop_vs_ambiguity([entries[-1]]) is None

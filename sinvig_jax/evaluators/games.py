@@ -95,6 +95,8 @@ def _log_entry(data: EvalData, i: int, res: Any, *, answerer: str, style: str | 
         "success": bool(res.success),
         "ground_truth_dialogue": [{"q": q, "a": a} for q, a in r.turns],
     }
+    if isinstance(r.meta, dict) and r.meta.get("candidates0") and res.request_from == "given":
+        entry["initial_candidates"] = len(r.meta["candidates0"])  # objects the record's request fits
     if user is not None:
         from data_pipelines.tabletop import DONT_UNDERSTAND
 
@@ -112,9 +114,29 @@ def _summary(entries: list[dict[str, Any]]) -> dict[str, Any]:
     out = {"n": n, "success_rate": sr, "mean_turns": _mean([e["num_turns"] for e in entries]),
            "mean_iou": _mean([e["iou"] for e in entries]),
            "stopped_by_predictor": _mean([e["stopped_by"] == "predictor" for e in entries])}
+    stop = stop_vs_ambiguity(entries)
+    if stop:
+        out["stop_vs_ambiguity"] = stop
     if entries and "user_resolved" in entries[0]:
         out["user_resolved"] = float(np.mean([e["user_resolved"] for e in entries]))
         out["not_understood_per_game"] = float(np.mean([e["not_understood"] for e in entries]))
+    return out
+
+
+def stop_vs_ambiguity(entries: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Does the stop predictor know when to ask? Splits the games whose given request fits one object
+    (nothing to ask: `initial_candidates` 1) from those it fits several, with the predictor's first
+    p_yes and the share of games with >= 1 question in each (None without that metadata)."""
+    games = [e for e in entries if "initial_candidates" in e and e["stop_probs"]]
+    if not games:
+        return None
+    out = {}
+    for name, sel in (("unambiguous", lambda e: e["initial_candidates"] == 1),
+                      ("ambiguous", lambda e: e["initial_candidates"] > 1)):
+        g = [e for e in games if sel(e)]
+        out[name] = {"n": len(g), "first_p_yes": _mean([e["stop_probs"][0] for e in g]),
+                     "asked": _mean([e["num_turns"] > 0 for e in g]),
+                     "success_rate": _mean([e["success"] for e in g])}
     return out
 
 
