@@ -260,6 +260,7 @@ def beam_search(
     eos_id: int = EOS_ID,
     length_penalty: float | jax.Array = 0.6,
     logit_mask_fn: LogitMaskFn | None = None,
+    beam_invariant: Callable[[str], bool] | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Beam search with T5X bookkeeping: K live beams (no EOS yet) and the K best finished ones.
 
@@ -271,6 +272,11 @@ def beam_search(
     any query. A query short of K finished sequences at `max_len` fills the rest with its live
     beams (cut at `max_len`, same normalisation). Slots that never held a valid sequence (only when
     constraints allow fewer than K) score about NEG_INF.
+
+    `beam_invariant(keystr_of_leaf_path) -> bool` marks cache leaves that the callback never writes
+    per beam (e.g. the cross-attention K/V and the encoder mask): they are tiled once and not
+    re-gathered each step. A parent beam is always one of its own query's K rows, and those rows of
+    such a leaf are equal, so skipping the gather changes nothing but the memory traffic.
 
     Returns (tokens int32 [batch, beam, max_len], scores float32 [batch, beam]), best first.
     """
@@ -309,7 +315,9 @@ def beam_search(
         parent, token = flat_idx // V, (flat_idx % V).astype(jnp.int32)
         live_seqs = jnp.take_along_axis(s.live_seqs, parent[..., None], axis=1).at[:, :, s.step].set(token)
         rows = (jnp.arange(B)[:, None] * K + parent).reshape(-1)
-        cache = _map_batched(lambda x: jnp.take(x, rows, axis=0), cache)
+        cache = jax.tree_util.tree_map_with_path(
+            lambda path, x: x if not jnp.ndim(x) or (beam_invariant and beam_invariant(jax.tree_util.keystr(path)))
+            else jnp.take(x, rows, axis=0), cache)
 
         # Finished: every live beam's EOS continuation competes with the finished ones.
         # A log-prob this low holds a NEG_INF term (masked token or dead beam): not a real sequence.

@@ -108,7 +108,8 @@ class RoleModel:
             out = decoding.greedy(fn, cache, batch_size=batch, max_len=max_len, logit_mask_fn=mask)
             return out.tokens, out.logprobs / jnp.maximum(out.lengths, 1)
         tokens, scores = decoding.beam_search(fn, cache, batch_size=batch, beam_size=beam_size, max_len=max_len,
-                                              length_penalty=length_penalty, logit_mask_fn=mask)
+                                              length_penalty=length_penalty, logit_mask_fn=mask,
+                                              beam_invariant=encoder_side_cache)
         return tokens[:, 0], scores[:, 0]
 
     @functools.partial(jax.jit, static_argnums=0)
@@ -136,6 +137,13 @@ class RoleModel:
         tok = jnp.take_along_axis(logp, dec_targets[..., None], -1)[..., 0]
         w = (dec_targets > 0).astype(jnp.float32)
         return (tok * w).sum(-1) / jnp.maximum(w.sum(-1), 1.0)
+
+
+def encoder_side_cache(path: str) -> bool:
+    """Decoder cache leaves computed once from the encoder (`init_cache`): the cross-attention K/V
+    and the encoder mask. Every beam of a query holds the same rows, so beam search need not
+    re-gather them (`decoding.beam_search(beam_invariant=...)`)."""
+    return "['cross_attn']" in path or path.endswith("['enc_mask']")
 
 
 def _ids_below(n: int) -> decoding.LogitMaskFn:

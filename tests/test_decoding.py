@@ -13,9 +13,10 @@ PAD, BOS, EOS = dec.PAD_ID, dec.BOS_ID, dec.EOS_ID
 V = 7  # PAD, BOS, EOS and four "text" tokens
 A, B, C, D = 3, 4, 5, 6
 
-_DECODER_STATICS = ("tokens_to_logits", "batch_size", "beam_size", "max_len", "bos_id", "eos_id", "logit_mask_fn")
-greedy = jax.jit(dec.greedy, static_argnames=[n for n in _DECODER_STATICS if n != "beam_size"])
-sample = jax.jit(dec.sample, static_argnames=[n for n in _DECODER_STATICS if n != "beam_size"])
+_DECODER_STATICS = ("tokens_to_logits", "batch_size", "beam_size", "max_len", "bos_id", "eos_id", "logit_mask_fn",
+                    "beam_invariant")
+greedy = jax.jit(dec.greedy, static_argnames=[n for n in _DECODER_STATICS if n not in ("beam_size", "beam_invariant")])
+sample = jax.jit(dec.sample, static_argnames=[n for n in _DECODER_STATICS if n not in ("beam_size", "beam_invariant")])
 beam_search = jax.jit(dec.beam_search, static_argnames=_DECODER_STATICS)
 
 
@@ -381,3 +382,36 @@ def test_reference_enumeration_is_complete():
     seqs = reference_finished(random_tables(0, 1)[0], 3, 0.0)
     assert len(seqs) == sum(4**k for k in range(3))
     assert len({tuple(s) for s, _ in seqs}) == len(seqs)
+
+
+def test_beam_invariant_leaves_are_not_regathered():
+    # The per-query table is the same in every beam of a query: skipping its gather changes nothing.
+    # Marking the per-beam history `prev` invariant is wrong, and must show (the predicate is used).
+    tables = random_tables(3, num_queries=2)
+    search = functools.partial(beam_search, markov2, markov_cache(tables), batch_size=2, beam_size=4, max_len=5)
+    want_tokens, want_scores = search()
+    tokens, scores = search(beam_invariant=lambda path: path == "['table']")
+    np.testing.assert_array_equal(tokens, want_tokens)
+    np.testing.assert_allclose(scores, want_scores, rtol=1e-6)
+    wrong_tokens, _ = search(beam_invariant=lambda path: path == "['prev']")
+    assert not np.array_equal(wrong_tokens, want_tokens)
+
+
+def test_encoder_side_cache_names_the_cross_attention_and_mask_leaves():
+    from sinvig_jax.inference import encoder_side_cache
+    from sinvig_jax.models import build_model, get_model_config
+    from sinvig_jax.models.encdec import init_cache, init_variables
+
+    cfg = get_model_config("tabletop_tiny")
+    model = build_model(cfg)
+    params = jax.eval_shape(lambda r: init_variables(model, r), jax.random.key(0))["params"]
+    enc = jax.ShapeDtypeStruct((2, 9, cfg.d_model), jnp.float32)
+    cache = jax.eval_shape(lambda p, e, m: init_cache(model, p, e, m, 6), params, enc,
+                           jax.ShapeDtypeStruct((2, 9), bool))
+    marked = {jax.tree_util.keystr(p): encoder_side_cache(jax.tree_util.keystr(p))
+              for p, _ in jax.tree_util.tree_leaves_with_path(cache)}
+    assert marked["['decoder']['enc_mask']"] and not marked["['decoder']['position']"]
+    for layer in range(cfg.dec_layers):
+        for kv in ("cached_key", "cached_value"):
+            assert marked[f"['decoder']['layer_{layer}']['cross_attn']['{kv}']"]
+            assert not marked[f"['decoder']['layer_{layer}']['self_attn']['{kv}']"]
