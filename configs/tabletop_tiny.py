@@ -27,6 +27,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # learns to read the image last; with them test MT-VG went 9.4% -> 22.2% (BENCHMARKS.md), at ~12%
     # lower throughput.
     c.model.region_heads = True
+    # The world's native 96 px (6x6 = 36 image tokens) instead of 64 px (4x4): on held-out scenes the
+    # ResNet tells the object categories apart 82% of the time at 96 px against 54% at 64 px
+    # (benchmarks/cnn_probe.py), and every request names a category. Steps cost 1.6x (bench_train.py),
+    # hence 1850 steps instead of 2950 in the same budget; val Guesser SR 30.5% against 18.0-25.8%
+    # (BENCHMARKS.md).
+    c.model.image_size = 96
 
     c.tokenizer.path = "data/tabletop/tokenizer.model"
     c.tokenizer.vocab_size = 1536
@@ -51,7 +57,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.optim.schedule = "cosine"
     c.optim.warmup_frac = 0.03
 
-    c.train.total_steps = 2950  # 19 min 47 s alone on 2 CPU cores, compiles included (BENCHMARKS.md)
+    # At 64 px, 2950 steps took 19 min 47 s alone on the fourth session's 2 cores. A 96 px step costs
+    # 1.56-1.64x a 64 px one (bench_train.py, both measured on the fifth session's slower machine),
+    # so 2950 / 1.6 steps (BENCHMARKS.md).
+    c.train.total_steps = 1850
     c.train.log_every = 25
     c.train.eval_every = 550
     c.train.eval_batches = 4
