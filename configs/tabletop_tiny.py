@@ -30,8 +30,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # The world's native 96 px (6x6 = 36 image tokens) instead of 64 px (4x4): on held-out scenes the
     # ResNet tells the object categories apart 82% of the time at 96 px against 54% at 64 px
     # (benchmarks/cnn_probe.py), and every request names a category. Steps cost 1.6x (bench_train.py),
-    # hence 1850 steps instead of 2950 in the same budget; val Guesser SR 30.5% against 18.0-25.8%
-    # (BENCHMARKS.md).
+    # hence 1850 steps instead of 2950 in the same budget. Two seeds each (BENCHMARKS.md): val Guesser
+    # SR 27.8% against 21.9%, test MT-VG 27.0% against 25.7% (within the seed spread).
     c.model.image_size = 96
 
     c.tokenizer.path = "data/tabletop/tokenizer.model"
