@@ -3,15 +3,18 @@
   python benchmarks/cnn_probe.py --steps 800                      # the tabletop_tiny ResNet (64 px, 4x4 grid)
   python benchmarks/cnn_probe.py --steps 800 --coord_channels     # with CoordConv input planes
   python benchmarks/cnn_probe.py --steps 800 --stages 2           # 8x8 grid
-  python benchmarks/cnn_probe.py --steps 800 --image_size 96      # 6x6 grid
+  python benchmarks/cnn_probe.py --steps 800 --image_size 96      # 6x6 grid (the config's size now)
+  python benchmarks/cnn_probe.py --steps 800 --groups 4           # GroupNorm with 4 groups
 
-Trains the ResNet (depth 18, --width, --stages, GroupNorm) with a per-cell head (Dense 128 + GELU, then
-a colour-word classifier and four 1000-way location-bin classifiers) on the first --records records
-of the tabletop `refer` split, targets from `input_pipeline.region_targets` (the object whose box
-centre is in the cell), AdamW --lr, batch 32, Gaussian bin targets of std 10 bins. Prints the colour
-accuracy and the mean absolute bin error (of 1000 bins across the image) on the training batch every
-100 steps. No transformer and no language: it separates "the image features carry the objects"
-from "the model binds the request to them" (benchmarks/grounding_probe.py).
+Trains the ResNet (depth 18, --width, --stages, GroupNorm with at most --groups groups) with a per-cell
+head (Dense 128 + GELU, then a colour-word classifier, an 8-way category classifier and four 1000-way
+location-bin classifiers) on the first --records records of the tabletop `refer` split, targets from
+`input_pipeline.region_targets` (the object whose box centre is in the cell; the category by the same
+rule, `cell_categories`), AdamW --lr, batch 32, Gaussian bin targets of std 10 bins. Every 100 steps
+it prints the colour and category accuracy and the mean absolute bin error (of 1000 bins across the
+image), on the training batch and on the --heldout records that follow the training ones. No
+transformer and no language: it separates "the image features carry the objects" from "the model
+binds the request to them" (benchmarks/grounding_probe.py).
 """
 
 from __future__ import annotations
