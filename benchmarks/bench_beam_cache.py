@@ -61,7 +61,7 @@ def main(argv=None) -> None:
         out = logits[None] + 1e-3 * touch[:, None] + 1e-3 * ids.astype(jnp.float32)
         return out, {"decoder": d}
 
-    sizes = {}
+    median_s = {}
     for name, inv in (("gather every leaf", None), ("encoder side invariant", encoder_side_cache)):
         run = jax.jit(lambda c, inv=inv: decoding.beam_search(fn, c, batch_size=B, beam_size=a.beam, max_len=L,
                                                                length_penalty=0.0, beam_invariant=inv))
@@ -71,11 +71,11 @@ def main(argv=None) -> None:
             t = time.perf_counter()
             jax.block_until_ready(run(cache))
             times.append(time.perf_counter() - t)
-        sizes[name] = sorted(times)[len(times) // 2]
+        median_s[name] = sorted(times)[len(times) // 2]
     cross_mb = a.layers * 2 * B * a.beam * a.src * a.heads * a.head_dim * 4 / 2**20
-    print(f"| {jax.devices()[0].platform} | batch {B} beam {a.beam}, {a.layers} layers, S {a.src}, H {a.heads} x {a.head_dim}, "
-          f"{L} steps | cross K/V {cross_mb:.0f} MiB | {1e3 * sizes['gather every leaf']:.1f} ms | "
-          f"{1e3 * sizes['encoder side invariant']:.1f} ms |")
+    print(f"| {jax.devices()[0].platform} | batch {B} beam {a.beam}, {a.layers} layers, S {a.src}, "
+          f"H {a.heads} x {a.head_dim}, {L} steps | cross K/V {cross_mb:.0f} MiB | "
+          f"{1e3 * median_s['gather every leaf']:.1f} ms | {1e3 * median_s['encoder side invariant']:.1f} ms |")
 
 
 if __name__ == "__main__":

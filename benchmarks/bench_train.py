@@ -68,7 +68,8 @@ def main(argv=None) -> int:
     if m.get("region_heads", False):  # the region heads' targets (input_pipeline.region_targets)
         n = image_grid(m) ** 2
         objects = rng.random((bs, n)) < 0.3
-        batch["region_words"] = np.where(objects[..., None], rng.integers(4, V, (bs, n, REGION_WORDS)), 0).astype(np.int32)
+        words = rng.integers(4, V, (bs, n, REGION_WORDS))
+        batch["region_words"] = np.where(objects[..., None], words, 0).astype(np.int32)
         batch["region_bins"] = np.where(objects[..., None], rng.integers(0, 1000, (bs, n, 4)), -1).astype(np.int32)
         batch["target_cell"] = rng.integers(0, n, bs).astype(np.int32)
     t = time.perf_counter()

@@ -33,9 +33,9 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 from data_pipelines.records import RecordReader  # noqa: E402
-from sinvig_jax import tokenizer as tk  # noqa: E402
 from data_pipelines.tabletop.vocab import CATEGORIES  # noqa: E402
-from sinvig_jax.input_pipeline import _cell, _centre, preprocess_image, region_targets  # noqa: E402
+from sinvig_jax import tokenizer as tk  # noqa: E402
+from sinvig_jax.input_pipeline import cell_objects, preprocess_image, region_targets  # noqa: E402
 from sinvig_jax.models.resnet import ResNet, resnet_stride  # noqa: E402
 
 
@@ -126,19 +126,11 @@ def main(argv=None) -> None:
 
 
 def cell_categories(record, grid: int) -> np.ndarray:
-    """Per-cell category index (1-based; 0 = no object), by the same rule as region_targets: the box
-    centre's cell, the object nearest the cell centre winning."""
+    """Per-cell category index (1-based; 0 = no object), for the objects `cell_objects` assigns."""
     names = list(CATEGORIES)
-    out = np.zeros(grid * grid, np.int32)
-    best = np.full(grid * grid, np.inf)
     objects = record.meta["scene"]["objects"]
-    for box, obj in zip(np.asarray(record.boxes, np.float64).reshape(-1, 4), objects):
-        cell = _cell(box, record, grid)
-        cx, cy = _centre(box, record, grid)
-        d = (cx - cell % grid - 0.5) ** 2 + (cy - cell // grid - 0.5) ** 2
-        if d < best[cell]:
-            best[cell], out[cell] = d, names.index(obj["category"]) + 1
-    return out
+    return np.asarray([names.index(objects[i]["category"]) + 1 if i >= 0 else 0
+                       for i in cell_objects(record, grid)], np.int32)
 
 
 if __name__ == "__main__":

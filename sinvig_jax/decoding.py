@@ -72,8 +72,11 @@ def expand_to_beams(x: jax.Array, beam_size: int) -> jax.Array:
     return jnp.repeat(x, beam_size, axis=0)
 
 
-def _map_batched(fn: Callable[[jax.Array], jax.Array], cache: Cache) -> Cache:
-    return jax.tree.map(lambda x: fn(x) if jnp.ndim(x) else x, cache)
+def _map_batched(fn: Callable[[jax.Array], jax.Array], cache: Cache,
+                 skip: Callable[[str], bool] | None = None) -> Cache:
+    """`fn` on every batched leaf; scalar leaves, and leaves whose key path `skip` names, as they are."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, x: fn(x) if jnp.ndim(x) and not (skip and skip(jax.tree_util.keystr(path))) else x, cache)
 
 
 def _check_cache(cache: Cache, batch_size: int) -> None:
@@ -315,9 +318,7 @@ def beam_search(
         parent, token = flat_idx // V, (flat_idx % V).astype(jnp.int32)
         live_seqs = jnp.take_along_axis(s.live_seqs, parent[..., None], axis=1).at[:, :, s.step].set(token)
         rows = (jnp.arange(B)[:, None] * K + parent).reshape(-1)
-        cache = jax.tree_util.tree_map_with_path(
-            lambda path, x: x if not jnp.ndim(x) or (beam_invariant and beam_invariant(jax.tree_util.keystr(path)))
-            else jnp.take(x, rows, axis=0), cache)
+        cache = _map_batched(lambda x: jnp.take(x, rows, axis=0), cache, skip=beam_invariant)
 
         # Finished: every live beam's EOS continuation competes with the finished ones.
         # A log-prob this low holds a NEG_INF term (masked token or dead beam): not a real sequence.

@@ -295,6 +295,21 @@ def _cell(box, record: rec_lib.Record, grid: int) -> int:
     return min(max(int(cy), 0), grid - 1) * grid + min(max(int(cx), 0), grid - 1)
 
 
+def cell_objects(record: rec_lib.Record, grid: int) -> np.ndarray:
+    """int [grid*grid]: the index of the object whose box centre falls in each cell (row-major, like
+    the image tokens; -1 = none). Where several centres share a cell, the one nearest the cell's
+    centre wins (the first of equals)."""
+    owner = np.full(grid * grid, -1, np.int64)
+    best = np.full(grid * grid, np.inf)
+    for i, box in enumerate(np.asarray(record.boxes, np.float64).reshape(-1, 4)):
+        cell = _cell(box, record, grid)
+        cx, cy = _centre(box, record, grid)
+        d = (cx - cell % grid - 0.5) ** 2 + (cy - cell // grid - 0.5) ** 2
+        if d < best[cell]:
+            best[cell], owner[cell] = d, i
+    return owner
+
+
 def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
                    max_words: int = REGION_WORDS) -> dict[str, np.ndarray]:
     """Dense grounding targets per image-grid cell (row-major, like the image tokens), for the
@@ -305,27 +320,22 @@ def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
       region_bins   int32 [grid*grid, 4]          that object's location bins x0 y0 x1 y1 (-1 = no object)
       target_cell   int32 []                      the cell of the target's box centre
 
-    Where several centres share a cell, the one nearest the cell's centre wins. Objects with no
-    description keep their box (bins) and no words.
+    Which object a cell holds is `cell_objects`. Objects with no description keep their box (bins)
+    and no words.
     """
     n = grid * grid
     words = np.zeros((n, max_words), np.int32)
     bins = np.full((n, 4), -1, np.int32)
-    best = np.full(n, np.inf)
-    for box, desc in zip(np.asarray(record.boxes, np.float64).reshape(-1, 4), object_descriptions(record)):
-        cell = _cell(box, record, grid)
-        cx, cy = _centre(box, record, grid)
-        d = (cx - cell % grid - 0.5) ** 2 + (cy - cell // grid - 0.5) ** 2
-        if d >= best[cell]:
+    boxes = np.asarray(record.boxes, np.float64).reshape(-1, 4)
+    descriptions = object_descriptions(record)
+    for cell, i in enumerate(cell_objects(record, grid)):
+        if i < 0:
             continue
         try:
-            b = tk.box_to_bins(box, record.width, record.height)
+            bins[cell] = tk.box_to_bins(boxes[i], record.width, record.height)
         except tk.BoxError as e:
             raise rec_lib.InvalidRecordError(f"record {record.name}: a box {e}") from e
-        best[cell] = d
-        bins[cell] = b
-        ids = tok.encode(desc)[:max_words] if desc.strip() else []
-        words[cell] = 0
+        ids = tok.encode(descriptions[i])[:max_words] if descriptions[i].strip() else []
         words[cell, : len(ids)] = ids
     return {"region_words": words, "region_bins": bins, "target_cell": np.int32(_cell(record.target_box, record, grid))}
 

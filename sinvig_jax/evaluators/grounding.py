@@ -78,7 +78,7 @@ def clue_breakdown(hit: np.ndarray, on_object: np.ndarray, data: EvalData) -> di
     if not metas or not all(isinstance(m, dict) and m.get("world") == "tabletop" and "candidates0" in m
                             and "dialogue" in m for m in metas):
         return None
-    keys = {"initial_candidates": [str(min(len(m["candidates0"]), 4)).replace("4", "4+") for m in metas],
+    keys = {"initial_candidates": [str(n) if n < 4 else "4+" for n in (len(m["candidates0"]) for m in metas)],
             "request_mode": [str(m.get("mode", "?")) for m in metas],
             "deciding_clue": [deciding_clue(m) for m in metas]}
     out: dict[str, Any] = {}
