@@ -48,6 +48,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.total_steps = 1000
     c.train.label_smoothing = 0.1
     c.train.region_loss_weight = 1.0  # with model.region_heads: weight of the region word + box losses
+    c.train.candidate_loss_weight = 1.0  # with model.candidate_head: weight of the candidate-cell loss
     c.train.bin_label_sigma = 0.0  # >0: Gaussian soft targets over neighbouring location bins (train.py)
     c.train.log_every = 50
     c.train.eval_every = 500

@@ -27,6 +27,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # learns to read the image last; with them test MT-VG went 9.4% -> 22.2% (BENCHMARKS.md), at ~12%
     # lower throughput.
     c.model.region_heads = True
+    # And per cell, whether its object is still a candidate after the prompt's dialogue prefix (the
+    # world's meta carries the sets: candidates0, dialogue[i].after): binding supervision on every
+    # Guesser, Questioner, stop and Oracle-answer prompt, for every object, where the pointer has one
+    # cell for the prompts that already single the target out.
+    c.model.candidate_head = True
     # The world's native 96 px (6x6 = 36 image tokens) instead of 64 px (4x4): on held-out scenes the
     # ResNet tells the object categories apart 82% of the time at 96 px against 54% at 64 px
     # (benchmarks/cnn_probe.py), and every request names a category. Steps cost 1.6x (bench_train.py),

@@ -265,9 +265,11 @@ def _make_example(record: rec_lib.Record, task: Task, k: int, image: np.ndarray,
 
 
 REGION_WORDS = 4  # word pieces kept per object in the region targets
-REGION_KEYS = ("region_words", "region_bins", "target_cell")  # batch fields with model.region_heads
+REGION_KEYS = ("region_words", "region_bins", "target_cell", "region_cands")  # batch fields with model.region_heads
 # Tasks whose prompt singles out the target (by dialogue or by region): they get a target_cell.
 POINTER_TASKS = (Task.GUESSER, Task.ORACLE_ANSWER, Task.ORACLE_REQUEST)
+# Tasks whose prompt holds the request and a dialogue prefix: they get that prefix's candidate cells.
+CANDIDATE_TASKS = (Task.GUESSER, Task.QUESTIONER, Task.STOP, Task.ORACLE_ANSWER)
 
 
 def image_grid(model_config) -> int:
@@ -310,8 +312,44 @@ def cell_objects(record: rec_lib.Record, grid: int) -> np.ndarray:
     return owner
 
 
+def dialogue_candidates(record: rec_lib.Record, k: int) -> list[int] | None:
+    """The objects (indices into record.boxes) still consistent with the request and the first k
+    answers, where the record's meta carries them: the tabletop world's `candidates0` (k = 0) and
+    `dialogue[k-1].after`. None where it does not, or where its `dialogue` does not have one entry
+    per turn (a writer that changes a record's dialogue must drop these fields).
+
+    Raises InvalidRecordError for candidates that are not indices of the record's boxes.
+    """
+    meta = record.meta if isinstance(record.meta, dict) else {}
+    dialogue = meta.get("dialogue")
+    if "candidates0" not in meta or not isinstance(dialogue, list) or len(dialogue) != len(record.turns):
+        return None
+    if not 0 <= k <= len(dialogue):
+        raise ValueError(f"record {record.name}: {k} turns asked for, it has {len(dialogue)}")
+    cands = meta["candidates0"] if k == 0 else (dialogue[k - 1] or {}).get("after")
+    if cands is None:
+        return None
+    n = len(record.boxes)
+    if not all(isinstance(i, int) and 0 <= i < n for i in cands):
+        raise rec_lib.InvalidRecordError(f"record {record.name}: candidates {cands} after {k} turns are not "
+                                         f"indices of its {n} boxes")
+    return list(cands)
+
+
+def candidate_cells(record: rec_lib.Record, owner: np.ndarray, k: int) -> np.ndarray:
+    """int32 [grid*grid] for the region heads' candidate head: 1 where the cell's object (`owner`, from
+    `cell_objects`) is still a candidate after k turns (`dialogue_candidates`), 0 where it is ruled
+    out, -1 where the cell holds no object or the record carries no candidates."""
+    out = np.full(owner.shape, -1, np.int32)
+    cands = dialogue_candidates(record, k)
+    if cands is not None:
+        has = owner >= 0
+        out[has] = np.isin(owner[has], cands).astype(np.int32)
+    return out
+
+
 def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
-                   max_words: int = REGION_WORDS) -> dict[str, np.ndarray]:
+                   max_words: int = REGION_WORDS, turns: int | None = None) -> dict[str, np.ndarray]:
     """Dense grounding targets per image-grid cell (row-major, like the image tokens), for the
     model's region heads (train.region_loss):
 
@@ -319,6 +357,8 @@ def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
                                                   in the cell (0 = none / padding)
       region_bins   int32 [grid*grid, 4]          that object's location bins x0 y0 x1 y1 (-1 = no object)
       target_cell   int32 []                      the cell of the target's box centre
+      region_cands  int32 [grid*grid]             `candidate_cells` after `turns` turns (per example:
+                                                  `_with_regions` sets it by task and prefix)
 
     Which object a cell holds is `cell_objects`. Objects with no description keep their box (bins)
     and no words.
@@ -328,7 +368,8 @@ def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
     bins = np.full((n, 4), -1, np.int32)
     boxes = np.asarray(record.boxes, np.float64).reshape(-1, 4)
     descriptions = object_descriptions(record)
-    for cell, i in enumerate(cell_objects(record, grid)):
+    owner = cell_objects(record, grid)
+    for cell, i in enumerate(owner):
         if i < 0:
             continue
         try:
@@ -337,19 +378,27 @@ def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
             raise rec_lib.InvalidRecordError(f"record {record.name}: a box {e}") from e
         ids = tok.encode(descriptions[i])[:max_words] if descriptions[i].strip() else []
         words[cell, : len(ids)] = ids
-    return {"region_words": words, "region_bins": bins, "target_cell": np.int32(_cell(record.target_box, record, grid))}
+    return {"region_words": words, "region_bins": bins, "target_cell": np.int32(_cell(record.target_box, record, grid)),
+            "region_cands": candidate_cells(record, owner, turns) if turns is not None else np.full(n, -1, np.int32)}
 
 
 def _with_regions(examples: list[dict[str, np.ndarray]], record: rec_lib.Record, tok: tk.Tokenizer,
                   config) -> list[dict[str, np.ndarray]]:
     """Adds `region_targets` to each example when the model has region heads (target_cell -1 for
-    tasks whose prompt does not single out the target: questioner, stop, caption, detection)."""
+    tasks whose prompt does not single out the target: questioner, stop, caption, detection;
+    region_cands -1 for tasks whose prompt holds no dialogue prefix: oracle_request, caption,
+    detection)."""
     if examples and config.model.get("region_heads", False):
-        regions = region_targets(record, tok, image_grid(config.model))
+        grid = image_grid(config.model)
+        regions = region_targets(record, tok, grid)
+        owner = cell_objects(record, grid)
         for ex in examples:
             ex.update(regions)
-            if TASKS[int(ex["task_id"])] not in POINTER_TASKS:
+            task = TASKS[int(ex["task_id"])]
+            if task not in POINTER_TASKS:
                 ex["target_cell"] = np.int32(-1)
+            if task in CANDIDATE_TASKS:
+                ex["region_cands"] = candidate_cells(record, owner, int(ex["turn"]))
     return examples
 
 

@@ -165,6 +165,21 @@ def region_losses(word_logits: jax.Array, bin_logits: jax.Array, target_logits: 
             "word_acc": word_acc, "bin_err": bin_err, "target_acc": tacc}
 
 
+def candidate_loss(cand_logits: jax.Array, cands: jax.Array) -> dict[str, jax.Array]:
+    """The candidate head (EncoderDecoder.candidate_logits) against `region_cands` (1 candidate, 0 ruled
+    out, -1 ignored): sigmoid cross-entropy averaged over the labelled cells, their accuracy at 0,
+    and the fraction of examples with labelled cells whose every cell is right."""
+    mask = (cands >= 0).astype(jnp.float32)
+    labels = jnp.maximum(cands, 0).astype(jnp.float32)
+    x = cand_logits.astype(jnp.float32)
+    bce = optax.sigmoid_binary_cross_entropy(x, labels) * mask
+    den = jnp.maximum(mask.sum(), 1.0)
+    right = ((x > 0) == (labels > 0)).astype(jnp.float32) * mask
+    rows = (mask.sum(-1) > 0).astype(jnp.float32)
+    exact = ((right.sum(-1) == mask.sum(-1)).astype(jnp.float32) * rows).sum() / jnp.maximum(rows.sum(), 1.0)
+    return {"cand_loss": bce.sum() / den, "cand_acc": right.sum() / den, "cand_exact": exact}
+
+
 def task_sums(values: jax.Array, weights: jax.Array, task_id: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Per-task sums of token values and of token weights: float32 [len(TASKS)] each."""
     onehot = jax.nn.one_hot(task_id, len(TASKS), dtype=jnp.float32)  # [B, K]
@@ -177,6 +192,8 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
     seed = int(config.seed)
     regions = bool(config.model.get("region_heads", False))
     region_weight = float(config.train.get("region_loss_weight", 1.0))
+    cand_head = regions and bool(config.model.get("candidate_head", False))
+    cand_weight = float(config.train.get("candidate_loss_weight", 1.0))
 
     def train_step(state: TrainState, batch: dict[str, jax.Array]) -> tuple[TrainState, dict[str, jax.Array]]:
         rng = jax.random.fold_in(jax.random.key(seed + 1), state.step)
@@ -198,9 +215,12 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
             loss = tok_loss.sum() / jnp.maximum(weights.sum(), 1.0)
             aux = {}
             if regions:  # dense grounding heads (EncoderDecoder.region_logits), added to the token loss
-                aux = region_losses(*outputs[1:], batch["region_words"], batch["region_bins"],
+                aux = region_losses(*outputs[1:4], batch["region_words"], batch["region_bins"],
                                     batch["target_cell"], bin_sigma)
                 loss = loss + region_weight * (aux["word_loss"] + aux["box_loss"] + aux["target_loss"])
+                if cand_head:
+                    aux.update(candidate_loss(outputs[4], batch["region_cands"]))
+                    loss = loss + cand_weight * aux["cand_loss"]
             return loss, (tok_loss, correct, new_vars.get("batch_stats", state.batch_stats), aux)
 
         (loss, (tok_loss, correct, new_stats, aux)), grads = jax.value_and_grad(loss_fn, has_aux=True)(

@@ -479,6 +479,36 @@ def test_region_targets_put_each_object_in_the_cell_of_its_centre(tokenizer):
     assert ip.object_descriptions(_record()) == ["cup", "bowl"]
 
 
+def test_candidate_cells_follow_the_dialogue_prefix(tokenizer):
+    # three objects, one per cell of the 2x2 grid but cell 2; the request fits objects 0 and 2, the
+    # first answer rules out 0, the second turn leaves 2
+    boxes = [[1, 1, 5, 5], [13, 9, 23, 15], [14, 1, 22, 6]]
+    two = TURNS[:2]
+    meta = {"candidates0": [0, 2], "dialogue": [{"after": [0, 2]}, {"after": [2]}]}
+    rec = _record(boxes=boxes, labels=["cup", "bowl", "cup"], target=2, turns=two, meta=meta)
+    owner = ip.cell_objects(rec, 2)
+    assert owner.tolist() == [0, 2, -1, 1]
+    assert ip.dialogue_candidates(rec, 0) == [0, 2] and ip.dialogue_candidates(rec, 2) == [2]
+    assert ip.candidate_cells(rec, owner, 0).tolist() == [1, 1, -1, 0]
+    assert ip.candidate_cells(rec, owner, 2).tolist() == [0, 1, -1, 0]
+    # no candidates in the meta, or a dialogue that is not the record's: unknown (-1) everywhere
+    assert ip.candidate_cells(_record(boxes=boxes, labels=["a", "b", "c"], target=0), owner, 0).tolist() == [-1] * 4
+    stale = _record(boxes=boxes, labels=["a", "b", "c"], target=2, turns=TURNS, meta=meta)
+    assert ip.dialogue_candidates(stale, 1) is None
+    with pytest.raises(rec_lib.InvalidRecordError, match="candidates"):
+        ip.dialogue_candidates(_record(boxes=boxes, labels=["a", "b", "c"], target=2, turns=two,
+                                       meta={**meta, "candidates0": [0, 7]}), 0)
+    # per task: the Guesser gets the full dialogue's set, the Questioner its prefix's, captions none
+    c = _config(".", {"a": 1.0}, tasks={"guesser": 1.0, "questioner": 1.0, "caption": 1.0})
+    c.model.resnet_stages = 3  # grid = 32 / 16 = 2
+    c.model.region_heads = True
+    exs = ip.expand_record(rec, tokenizer, c, np.random.default_rng(0))
+    by_task = {ip.TASKS[int(e["task_id"])]: (int(e["turn"]), e["region_cands"].tolist()) for e in exs}
+    assert by_task[Task.GUESSER] == (2, [0, 1, -1, 0]) and by_task[Task.CAPTION][1] == [-1] * 4
+    k, cands = by_task[Task.QUESTIONER]
+    assert cands == ip.candidate_cells(rec, owner, k).tolist()
+
+
 def test_region_targets_are_added_only_with_region_heads(tokenizer):
     c = _config(".", {"a": 1.0}, tasks={"guesser": 1.0, "caption": 1.0})
     c.model.resnet_stages = 2  # grid = 32 / 8 = 4

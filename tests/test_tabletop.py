@@ -71,6 +71,11 @@ def test_questions_are_informative_and_dialogue_ends_at_target(train, heldout_sp
             assert new == t.after and ex.target in new and len(new) < len(cands)
             cands = new
         assert cands == [ex.target], (ex.split, ex.index)
+        # the record's meta carries the sets (the region heads' candidate targets)
+        meta = ex.meta()
+        assert meta["candidates0"] == ex.candidates0
+        assert [d["after"] for d in meta["dialogue"]] == [t.after for t in ex.turns]
+        assert all(d["n_after"] == len(d["after"]) for d in meta["dialogue"])
 
 
 def test_boxes_inside_image_and_large_enough(train, heldout_splits):

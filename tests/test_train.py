@@ -168,29 +168,42 @@ def test_region_losses_on_crafted_logits():
     assert float(none["target_loss"]) == 0.0  # no example with a target cell: nothing counted
 
 
+def test_candidate_loss_on_crafted_logits():
+    cands = jnp.array([[1, 0, -1], [-1, -1, -1], [0, 0, 1]])  # row 1: nothing labelled
+    logits = jnp.array([[2.0, -2.0, 50.0], [9.0, 9.0, 9.0], [0.5, -1.0, -3.0]])
+    out = train.candidate_loss(logits, cands)
+    sp = lambda x: np.log1p(np.exp(x))  # noqa: E731  softplus: the BCE of logit x against label 0 is sp(x)
+    expected = (sp(-2.0) + sp(-2.0) + sp(0.5) + sp(-1.0) + sp(3.0)) / 5
+    np.testing.assert_allclose(float(out["cand_loss"]), expected, rtol=1e-5)
+    np.testing.assert_allclose(float(out["cand_acc"]), 3 / 5)  # row 2: cell 0 and cell 2 wrong
+    np.testing.assert_allclose(float(out["cand_exact"]), 1 / 2)  # of the two labelled rows, row 0
+
+
 def test_region_heads_train_and_leave_inference_unchanged():
     config = tiny_config(data=1, fsdp=1)
     config.model.region_heads = True
+    config.model.candidate_head = True
     model = build_model(config.model)
     tx, schedule = optim.make_optimizer(config.optim, 10)
     state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))
-    assert "region_box_proj" in state.params
+    assert "region_box_proj" in state.params and "region_cand_proj" in state.params
     batch = next(synthetic_batches(1))
     grid = 16 // 8
     rng = np.random.default_rng(0)
     batch["region_words"] = rng.integers(0, 1104, (8, grid * grid, 4)).astype(np.int32)
     batch["region_bins"] = rng.integers(-1, 1000, (8, grid * grid, 4)).astype(np.int32)
     batch["target_cell"] = rng.integers(-1, grid * grid, 8).astype(np.int32)
+    batch["region_cands"] = rng.integers(-1, 2, (8, grid * grid)).astype(np.int32)
     step = jax.jit(train.make_train_step(model, tx, schedule, config))
     new, m = step(*step(state, batch)[:1], batch)  # two steps: the schedule's lr is 0 at step 0
     assert np.isfinite(float(m["loss"]))
-    assert min(float(m[f"region_{k}_loss"]) for k in ("word", "box", "target")) > 0
-    g = np.abs(np.asarray(new.params["region_box_proj"]["kernel"]) - np.asarray(state.params["region_box_proj"]["kernel"]))
-    assert g.max() > 0  # the heads are trained
+    assert min(float(m[f"region_{k}_loss"]) for k in ("word", "box", "target", "cand")) > 0
+    for head in ("region_box_proj", "region_cand_proj"):  # the heads are trained
+        assert np.abs(np.asarray(new.params[head]["kernel"]) - np.asarray(state.params[head]["kernel"])).max() > 0
     # the plain forward (inference) is the same model: same logits as forward_with_regions
     args = (batch["image"], batch["enc_tokens"], batch["dec_inputs"])
     plain = model.apply({"params": new.params}, *args)
-    logits, words, bins, target = model.apply({"params": new.params}, *args, method=model.forward_with_regions)
+    logits, words, bins, target, cand = model.apply({"params": new.params}, *args, method=model.forward_with_regions)
     np.testing.assert_allclose(np.asarray(plain), np.asarray(logits), rtol=1e-5, atol=1e-5)
     assert words.shape == (8, grid * grid, 1104) and bins.shape == (8, grid * grid, 4, 1000)
-    assert target.shape == (8, grid * grid)
+    assert target.shape == (8, grid * grid) and cand.shape == (8, grid * grid)

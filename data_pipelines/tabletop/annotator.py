@@ -45,7 +45,8 @@ class Turn:
 
     def to_json(self) -> dict:
         return {"topic": self.question.topic, "question": self.question.to_json(), "answer": self.answer.to_json(),
-                "n_before": len(self.before), "n_after": len(self.after)}
+                "n_before": len(self.before), "n_after": len(self.after),
+                "after": [int(i) for i in self.after]}  # the objects still consistent after this answer
 
 
 # -- clarity checks (pixels at 96 px, scaled) ---------------------------------------------------

@@ -256,6 +256,8 @@ class EncoderDecoder(nn.Module):
             self.region_box_proj = nn.Dense(4 * c.d_model, dtype=dtype, param_dtype=param_dtype,
                                             name="region_box_proj")
             self.region_target_proj = nn.Dense(1, dtype=dtype, param_dtype=param_dtype, name="region_target_proj")
+            if c.get("candidate_head", False):
+                self.region_cand_proj = nn.Dense(1, dtype=dtype, param_dtype=param_dtype, name="region_cand_proj")
 
     def encode(self, images: jnp.ndarray, enc_tokens: jnp.ndarray, *, train: bool = False
                ) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -286,6 +288,8 @@ class EncoderDecoder(nn.Module):
         enc_out, enc_mask = self.encode(images, enc_tokens, train=train)
         if self.config.get("region_heads", False) and self.is_initializing():
             self.region_logits(enc_out, images.shape[1])  # create the heads' params at init
+            if self.config.get("candidate_head", False):
+                self.candidate_logits(enc_out, images.shape[1])
         return self.decode(dec_inputs, enc_out, enc_mask, train=train)
 
     def region_logits(self, enc_out: jnp.ndarray, image_size: int
@@ -311,13 +315,25 @@ class EncoderDecoder(nn.Module):
         target = self.region_target_proj(img)[..., 0].astype(jnp.float32)
         return words, jnp.einsum("bncd,vd->bncv", q, bins, preferred_element_type=jnp.float32), target
 
+    def candidate_logits(self, enc_out: jnp.ndarray, image_size: int) -> jnp.ndarray:
+        """Candidate head (config.candidate_head, with region_heads; training only): float32 [B, N], per
+        grid cell the logit that its object is still consistent with the request and the dialogue
+        in the prompt. Where the pointer asks only for the target once the dialogue has singled it
+        out, this asks at every prefix, for every object: what the request's words and each answer
+        (a colour, "no", "second from the left") do to the set, the state a Questioner and a stop
+        predictor need too."""
+        n = (image_size // resnet_stride(self.config.resnet_stages)) ** 2
+        return self.region_cand_proj(enc_out[:, :n])[..., 0].astype(jnp.float32)
+
     def forward_with_regions(self, images: jnp.ndarray, enc_tokens: jnp.ndarray, dec_inputs: jnp.ndarray,
                              *, train: bool = False) -> tuple[jnp.ndarray, ...]:
         """`__call__` plus `region_logits` from the same encoder pass:
-        (logits, word_logits, bin_logits, target_logits)."""
+        (logits, word_logits, bin_logits, target_logits), then candidate_logits with
+        config.candidate_head."""
         enc_out, enc_mask = self.encode(images, enc_tokens, train=train)
+        cands = (self.candidate_logits(enc_out, images.shape[1]),) if self.config.get("candidate_head", False) else ()
         return (self.decode(dec_inputs, enc_out, enc_mask, train=train),
-                *self.region_logits(enc_out, images.shape[1]))
+                *self.region_logits(enc_out, images.shape[1]), *cands)
 
 
 def build_model(model_config: ml_collections.ConfigDict) -> EncoderDecoder:

@@ -65,6 +65,7 @@ def _base() -> ml_collections.ConfigDict:
     c.smooth_bin_init = False  # location-token embeddings smooth in the bin index (encdec.py)
     c.image_pos = "learned"  # 'learned' | 'bins': image grid positions start as location tokens (encdec.py)
     c.region_heads = False  # dense grounding heads on the image tokens, trained by train.region_loss_weight
+    c.candidate_head = False  # with region_heads: per cell, still a candidate after the prompt's dialogue?
     c.coord_channels = False  # CoordConv x/y input planes for the ResNet (models/resnet.py)
     c.rel_pos_bias = False  # OFA's per-layer relative-position bias tables (models/layers.py)
     c.remat = False  # nn.remat each layer (policy nothing_saveable)

@@ -1,0 +1,127 @@
+"""How well the training-only region heads of a checkpoint do on held-out scenes, per task.
+
+  python benchmarks/region_probe.py --checkpoint workdirs/tabletop_r0 [--data data/tabletop] [--split val]
+
+The heads (model.region_heads, model.candidate_head) read the encoder's image tokens. What they get
+right on records the model never trained on says how far the encoder has bound the prompt to the
+image cells. That is the state the Guesser, the Questioner and the stop predictor decode from. Per
+task, over --max_examples examples of --split (teacher-forced forward, no decoding):
+
+  word_acc     cells with an object whose argmax word piece is one of its description's
+  pointer_acc  examples with a target cell (guesser, oracle) whose pointer argmax is that cell
+  cand_acc     labelled cells (cell has an object, the record carries candidate sets) whose
+               candidate logit has the right sign
+  cand_exact   examples whose every labelled cell is right
+  one_left     examples whose true set is a single object, and whose predicted set has exactly one
+               member (so it could tell the stop predictor "clear"): rate among those, and the rate
+               of a predicted single member among examples with several true candidates
+
+Prints a markdown table; --out writes the numbers as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from sinvig_jax import checkpoint as ckpt_lib  # noqa: E402
+from sinvig_jax.input_pipeline import TASKS, make_eval_batches, task_weights  # noqa: E402
+from sinvig_jax.models import build_model  # noqa: E402
+from sinvig_jax.tokenizer import Tokenizer  # noqa: E402
+
+
+def region_scores(words: np.ndarray, targets: np.ndarray, cands: np.ndarray | None, batch: dict) -> dict:
+    """Per-example sums for one batch (numpy): {name: float [B]} of hits and counts."""
+    wmask = batch["region_words"] > 0
+    has = wmask.any(-1)
+    top = words.argmax(-1)[..., None]
+    out = {"word_hit": ((top == batch["region_words"]) & wmask).any(-1).sum(-1).astype(float),
+           "word_n": has.sum(-1).astype(float)}
+    tc = batch["target_cell"]
+    out["ptr_n"] = (tc >= 0).astype(float)
+    out["ptr_hit"] = ((targets.argmax(-1) == tc) & (tc >= 0)).astype(float)
+    if cands is not None:
+        lab = batch["region_cands"]
+        m = lab >= 0
+        pred = cands > 0
+        right = (pred == (lab > 0)) & m
+        out["cand_n"], out["cand_hit"] = m.sum(-1).astype(float), right.sum(-1).astype(float)
+        rows = m.any(-1)
+        out["rows"] = rows.astype(float)
+        out["exact"] = (rows & (right.sum(-1) == m.sum(-1))).astype(float)
+        true_one = rows & ((lab > 0).sum(-1) == 1)
+        pred_one = (pred & m).sum(-1) == 1
+        out["one_true"], out["one_true_pred_one"] = true_one.astype(float), (true_one & pred_one).astype(float)
+        many = rows & ((lab > 0).sum(-1) > 1)
+        out["many_true"], out["many_true_pred_one"] = many.astype(float), (many & pred_one).astype(float)
+    return out
+
+
+def main(argv=None) -> dict[str, dict[str, float]]:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", help="dataset dir (default: the checkpoint config's data.dir)")
+    p.add_argument("--split", default="val")
+    p.add_argument("--max_examples", type=int, default=1024, help="examples over all tasks")
+    p.add_argument("--batch_size", type=int, default=64)
+    p.add_argument("--out", help="write the table's numbers as JSON here")
+    a = p.parse_args(argv)
+
+    config, variables, step = ckpt_lib.load_for_inference(a.checkpoint)
+    if not config.model.get("region_heads", False):
+        raise SystemExit(f"{a.checkpoint}: the model has no region heads (model.region_heads is False)")
+    if a.data:
+        config.data.dir = a.data
+    tok = Tokenizer.load(config.tokenizer.path)
+    model = build_model(config.model)
+    with_cands = bool(config.model.get("candidate_head", False))
+    trained = set(task_weights(config)).union(*(task_weights(config, s) for s in config.data.get("source_tasks", {})))
+    batches = make_eval_batches(config, tok, a.split, tasks=[t.value for t in TASKS if t in trained],
+                                max_examples=a.max_examples, batch_size=a.batch_size)
+
+    @jax.jit
+    def heads(variables, image, enc_tokens, dec_inputs):
+        out = model.apply(variables, image, enc_tokens, dec_inputs, method=model.forward_with_regions)
+        return out[1], out[3], (out[4] if with_cands else None)
+
+    sums: dict[str, dict[str, float]] = {}
+    for batch in batches:
+        words, targets, cands = jax.device_get(heads(variables, batch["image"], batch["enc_tokens"],
+                                                     batch["dec_inputs"]))
+        scores = region_scores(words, targets, cands, batch)
+        for t in np.unique(batch["task_id"][batch["valid"]]):
+            rows = batch["valid"] & (batch["task_id"] == t)
+            acc = sums.setdefault(TASKS[int(t)].value, {"examples": 0.0})
+            acc["examples"] += float(rows.sum())
+            for k, v in scores.items():
+                acc[k] = acc.get(k, 0.0) + float(v[rows].sum())
+
+    ratio = lambda s, num, den: round(s[num] / s[den], 3) if s.get(den) else None  # noqa: E731
+    table = {task: {"examples": int(s["examples"]), "word_acc": ratio(s, "word_hit", "word_n"),
+                    "pointer_acc": ratio(s, "ptr_hit", "ptr_n"), "cand_acc": ratio(s, "cand_hit", "cand_n"),
+                    "cand_exact": ratio(s, "exact", "rows"),
+                    "one_left_pred_one": ratio(s, "one_true_pred_one", "one_true"),
+                    "several_left_pred_one": ratio(s, "many_true_pred_one", "many_true")}
+             for task, s in sorted(sums.items())}
+    cols = ["examples", "word_acc", "pointer_acc", "cand_acc", "cand_exact", "one_left_pred_one",
+            "several_left_pred_one"]
+    print(f"region heads of {a.checkpoint} (step {step}) on {a.split}:\n")
+    print("| task | " + " | ".join(cols) + " |")
+    print("|---" * (len(cols) + 1) + "|")
+    for task, row in table.items():
+        print(f"| {task} | " + " | ".join("-" if row[c] is None else str(row[c]) for c in cols) + " |")
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump({"checkpoint": a.checkpoint, "step": step, "split": a.split, "tasks": table}, f, indent=1)
+    return table
+
+
+if __name__ == "__main__":
+    main()
