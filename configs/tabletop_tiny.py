@@ -30,7 +30,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # And per cell, whether its object is still a candidate after the prompt's dialogue prefix (the
     # world's meta carries the sets: candidates0, dialogue[i].after): binding supervision on every
     # Guesser, Questioner, stop and Oracle-answer prompt, for every object, where the pointer has one
-    # cell for the prompts that already single the target out.
+    # cell for the prompts that already single the target out. Two seeds each (BENCHMARKS.md): test
+    # MT-VG 29.2% against 27.0%, val 27.0% against 27.8% (within the seed spread), and in both seeds a
+    # larger dialogue gain over the request alone (+5.4, +7.4 points against +3.6, +4.6).
     c.model.candidate_head = True
     # The world's native 96 px (6x6 = 36 image tokens) instead of 64 px (4x4): on held-out scenes the
     # ResNet tells the object categories apart 82% of the time at 96 px against 54% at 64 px
