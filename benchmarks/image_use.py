@@ -25,7 +25,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sinvig_jax import checkpoint as ckpt_lib  # noqa: E402
-from sinvig_jax.input_pipeline import TASKS, make_eval_batches, task_weights  # noqa: E402
+from sinvig_jax.input_pipeline import TASKS, make_eval_batches, trained_tasks  # noqa: E402
 from sinvig_jax.models import build_model  # noqa: E402
 from sinvig_jax.tokenizer import Tokenizer  # noqa: E402
 from sinvig_jax.train import cross_entropy, task_sums  # noqa: E402
@@ -41,23 +41,34 @@ def shift_within_task(x: np.ndarray, task_id: np.ndarray) -> np.ndarray:
     return out
 
 
-def main(argv=None) -> dict[str, dict[str, float]]:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def eval_arguments(doc: str, max_examples: int) -> argparse.ArgumentParser:
+    """The command line of the checkpoint probes: --checkpoint, --data, --split, --max_examples, --batch_size."""
+    p = argparse.ArgumentParser(description=doc.splitlines()[0])
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--data", help="dataset dir (default: the checkpoint config's data.dir)")
     p.add_argument("--split", default="val")
-    p.add_argument("--max_examples", type=int, default=768, help="examples over all tasks")
+    p.add_argument("--max_examples", type=int, default=max_examples, help="examples over all tasks")
     p.add_argument("--batch_size", type=int, default=64)
-    a = p.parse_args(argv)
+    return p
 
+
+def load_probe(a: argparse.Namespace, check=None):
+    """(config, variables, step, model, batches): the checkpoint of `a.checkpoint` and eval batches of
+    `a.split` for every task it was trained on. `check(config)` runs before the batches are made."""
     config, variables, step = ckpt_lib.load_for_inference(a.checkpoint)
+    if check is not None:
+        check(config)
     if a.data:
         config.data.dir = a.data
     tok = Tokenizer.load(config.tokenizer.path)
-    model = build_model(config.model)
-    trained = set(task_weights(config)).union(*(task_weights(config, s) for s in config.data.get("source_tasks", {})))
-    batches = make_eval_batches(config, tok, a.split, tasks=[t.value for t in TASKS if t in trained],
+    batches = make_eval_batches(config, tok, a.split, tasks=[t.value for t in trained_tasks(config)],
                                 max_examples=a.max_examples, batch_size=a.batch_size)
+    return config, variables, step, build_model(config.model), batches
+
+
+def main(argv=None) -> dict[str, dict[str, float]]:
+    a = eval_arguments(__doc__, 768).parse_args(argv)
+    config, variables, step, model, batches = load_probe(a)
 
     @jax.jit
     def losses(v, b):

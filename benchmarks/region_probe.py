@@ -21,7 +21,6 @@ Prints a markdown table; --out writes the numbers as JSON.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -31,10 +30,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sinvig_jax import checkpoint as ckpt_lib  # noqa: E402
-from sinvig_jax.input_pipeline import TASKS, make_eval_batches, task_weights  # noqa: E402
-from sinvig_jax.models import build_model  # noqa: E402
-from sinvig_jax.tokenizer import Tokenizer  # noqa: E402
+from benchmarks.image_use import eval_arguments, load_probe  # noqa: E402
+from sinvig_jax.input_pipeline import TASKS  # noqa: E402
 
 
 def region_scores(words: np.ndarray, targets: np.ndarray, cands: np.ndarray | None, batch: dict) -> dict:
@@ -65,26 +62,16 @@ def region_scores(words: np.ndarray, targets: np.ndarray, cands: np.ndarray | No
 
 
 def main(argv=None) -> dict[str, dict[str, float]]:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--data", help="dataset dir (default: the checkpoint config's data.dir)")
-    p.add_argument("--split", default="val")
-    p.add_argument("--max_examples", type=int, default=1024, help="examples over all tasks")
-    p.add_argument("--batch_size", type=int, default=64)
+    p = eval_arguments(__doc__, 1024)
     p.add_argument("--out", help="write the table's numbers as JSON here")
     a = p.parse_args(argv)
 
-    config, variables, step = ckpt_lib.load_for_inference(a.checkpoint)
-    if not config.model.get("region_heads", False):
-        raise SystemExit(f"{a.checkpoint}: the model has no region heads (model.region_heads is False)")
-    if a.data:
-        config.data.dir = a.data
-    tok = Tokenizer.load(config.tokenizer.path)
-    model = build_model(config.model)
+    def check(config):
+        if not config.model.get("region_heads", False):
+            raise SystemExit(f"{a.checkpoint}: the model has no region heads (model.region_heads is False)")
+
+    config, variables, step, model, batches = load_probe(a, check)
     with_cands = bool(config.model.get("candidate_head", False))
-    trained = set(task_weights(config)).union(*(task_weights(config, s) for s in config.data.get("source_tasks", {})))
-    batches = make_eval_batches(config, tok, a.split, tasks=[t.value for t in TASKS if t in trained],
-                                max_examples=a.max_examples, batch_size=a.batch_size)
 
     @jax.jit
     def heads(variables, image, enc_tokens, dec_inputs):

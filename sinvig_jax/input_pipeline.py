@@ -176,6 +176,13 @@ def task_weights(config, source: str | None = None) -> dict[Task, float]:
     return out
 
 
+def trained_tasks(config) -> list[Task]:
+    """The tasks some mixture source trains (`task_weights` of config.data.tasks and of every
+    config.data.source_tasks entry), in TASKS order."""
+    trained = set(task_weights(config)).union(*(task_weights(config, s) for s in _source_tasks(config)))
+    return [t for t in Task if t in trained]
+
+
 def _applicable(record: rec_lib.Record, task: Task) -> bool:
     if task in (Task.QUESTIONER, Task.ORACLE_ANSWER):
         return bool(record.turns)
@@ -349,7 +356,7 @@ def candidate_cells(record: rec_lib.Record, owner: np.ndarray, k: int) -> np.nda
 
 
 def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
-                   max_words: int = REGION_WORDS, turns: int | None = None) -> dict[str, np.ndarray]:
+                   max_words: int = REGION_WORDS, owner: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Dense grounding targets per image-grid cell (row-major, like the image tokens), for the
     model's region heads (train.region_loss):
 
@@ -357,18 +364,18 @@ def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
                                                   in the cell (0 = none / padding)
       region_bins   int32 [grid*grid, 4]          that object's location bins x0 y0 x1 y1 (-1 = no object)
       target_cell   int32 []                      the cell of the target's box centre
-      region_cands  int32 [grid*grid]             `candidate_cells` after `turns` turns (per example:
-                                                  `_with_regions` sets it by task and prefix)
+      region_cands  int32 [grid*grid]             all -1 here; `_with_regions` sets each example's
+                                                  `candidate_cells` by its task and dialogue prefix
 
-    Which object a cell holds is `cell_objects`. Objects with no description keep their box (bins)
-    and no words.
+    Which object a cell holds is `cell_objects` (or `owner`, its result when the caller has it).
+    Objects with no description keep their box (bins) and no words.
     """
     n = grid * grid
     words = np.zeros((n, max_words), np.int32)
     bins = np.full((n, 4), -1, np.int32)
     boxes = np.asarray(record.boxes, np.float64).reshape(-1, 4)
     descriptions = object_descriptions(record)
-    owner = cell_objects(record, grid)
+    owner = cell_objects(record, grid) if owner is None else owner
     for cell, i in enumerate(owner):
         if i < 0:
             continue
@@ -379,7 +386,7 @@ def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
         ids = tok.encode(descriptions[i])[:max_words] if descriptions[i].strip() else []
         words[cell, : len(ids)] = ids
     return {"region_words": words, "region_bins": bins, "target_cell": np.int32(_cell(record.target_box, record, grid)),
-            "region_cands": candidate_cells(record, owner, turns) if turns is not None else np.full(n, -1, np.int32)}
+            "region_cands": np.full(n, -1, np.int32)}
 
 
 def _with_regions(examples: list[dict[str, np.ndarray]], record: rec_lib.Record, tok: tk.Tokenizer,
@@ -390,8 +397,8 @@ def _with_regions(examples: list[dict[str, np.ndarray]], record: rec_lib.Record,
     detection)."""
     if examples and config.model.get("region_heads", False):
         grid = image_grid(config.model)
-        regions = region_targets(record, tok, grid)
         owner = cell_objects(record, grid)
+        regions = region_targets(record, tok, grid, owner=owner)
         for ex in examples:
             ex.update(regions)
             task = TASKS[int(ex["task_id"])]

@@ -305,8 +305,8 @@ class EncoderDecoder(nn.Module):
         the prompt's words (or region) to the image cells: the binding a Guesser trained from
         scratch otherwise learns last.
         """
-        n = (image_size // resnet_stride(self.config.resnet_stages)) ** 2
-        img = enc_out[:, :n]
+        img = self._image_tokens(enc_out, image_size)
+        n = img.shape[1]
         embedding = self.token_embed.embedding.astype(img.dtype)
         words = jnp.einsum("bnd,vd->bnv", img, embedding, preferred_element_type=jnp.float32)
         b, _, d = img.shape
@@ -322,8 +322,11 @@ class EncoderDecoder(nn.Module):
         out, this asks at every prefix, for every object: what the request's words and each answer
         (a colour, "no", "second from the left") do to the set, the state a Questioner and a stop
         predictor need too."""
-        n = (image_size // resnet_stride(self.config.resnet_stages)) ** 2
-        return self.region_cand_proj(enc_out[:, :n])[..., 0].astype(jnp.float32)
+        return self.region_cand_proj(self._image_tokens(enc_out, image_size))[..., 0].astype(jnp.float32)
+
+    def _image_tokens(self, enc_out: jnp.ndarray, image_size: int) -> jnp.ndarray:
+        """The encoder outputs of the image grid (they come first, row-major)."""
+        return enc_out[:, :(image_size // resnet_stride(self.config.resnet_stages)) ** 2]
 
     def forward_with_regions(self, images: jnp.ndarray, enc_tokens: jnp.ndarray, dec_inputs: jnp.ndarray,
                              *, train: bool = False) -> tuple[jnp.ndarray, ...]:
