@@ -72,6 +72,8 @@ def main(argv=None) -> int:
         batch["region_words"] = np.where(objects[..., None], words, 0).astype(np.int32)
         batch["region_bins"] = np.where(objects[..., None], rng.integers(0, 1000, (bs, n, 4)), -1).astype(np.int32)
         batch["target_cell"] = rng.integers(0, n, bs).astype(np.int32)
+        if m.get("candidate_head", False):  # 1 / 0 = still a candidate or not, -1 = no object in the cell
+            batch["region_cands"] = np.where(objects, rng.integers(0, 2, (bs, n)), -1).astype(np.int32)
     t = time.perf_counter()
     compiled = step.lower(state, batch).compile()
     compile_s = time.perf_counter() - t

@@ -2,7 +2,18 @@
 
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
+
+def _xla_flags(flags: str) -> str:
+    """The test flags added to any the caller set: 8 fake CPU devices, and XLA's backend (LLVM)
+    optimisation off. The tests' programs are tiny, so compiling is most of their time: level 0 compiles a
+    train step ~4x faster (12 s -> 3 s for the tiny model) and runs it slower by milliseconds."""
+    for flag in ("--xla_force_host_platform_device_count=8", "--xla_backend_optimization_level=0"):
+        if flag.split("=")[0] not in flags:
+            flags = f"{flags} {flag}".strip()
+    return flags
+
+
+os.environ["XLA_FLAGS"] = _xla_flags(os.environ.get("XLA_FLAGS", ""))
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import random  # noqa: E402
