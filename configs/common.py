@@ -48,6 +48,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.total_steps = 1000
     c.train.label_smoothing = 0.1
     c.train.region_loss_weight = 1.0  # with model.region_heads: weight of the region word + box losses
+    # with model.region_heads: word and box logits on the first K object-holding cells only (0 = all cells;
+    # exact when K covers every image's objects, else train/region_cells_dropped says what is left out)
+    c.train.region_cells = 0
     c.train.candidate_loss_weight = 1.0  # with model.candidate_head: weight of the candidate-cell loss
     c.train.bin_label_sigma = 0.0  # >0: Gaussian soft targets over neighbouring location bins (train.py)
     c.train.log_every = 50

@@ -34,6 +34,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # MT-VG 29.2% against 27.0%, val 27.0% against 27.8% (within the seed spread), and in both seeds a
     # larger dialogue gain over the request alone (+5.4, +7.4 points against +3.6, +4.6).
     c.model.candidate_head = True
+    # The word and box heads on the cells that hold objects only (at most 7 of the 36 here, so the losses
+    # are those of the full grid): 15% less step time at a Guesser batch's widths (BENCHMARKS.md).
+    c.train.region_cells = 8
     # The world's native 96 px (6x6 = 36 image tokens) instead of 64 px (4x4): on held-out scenes the
     # ResNet tells the object categories apart 82% of the time at 96 px against 54% at 64 px
     # (benchmarks/cnn_probe.py), and every request names a category. Steps cost 1.6x (bench_train.py),

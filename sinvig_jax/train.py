@@ -165,6 +165,23 @@ def region_losses(word_logits: jax.Array, bin_logits: jax.Array, target_logits: 
             "word_acc": word_acc, "bin_err": bin_err, "target_acc": tacc}
 
 
+def select_region_cells(words: jax.Array, bins: jax.Array, k: int
+                        ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """The first `k` cells of each example that hold an object (region words or bins), for the
+    word and box heads, whose losses count those cells only: (cells int32 [B,k], their words
+    [B,k,P] and bins [B,k,4], padding cells masked as empty; the fraction of occupied cells left out,
+    0 when no example has more than k). Equal losses to the full grid when k covers every example's
+    objects (the tabletop world has at most 7); train.region_cells sets k."""
+    occupied = (words > 0).any(-1) | (bins >= 0).any(-1)  # [B,N]
+    cells = jnp.argsort(~occupied, axis=-1, stable=True)[:, :k].astype(jnp.int32)  # occupied first, in order
+    keep = jnp.take_along_axis(occupied, cells, axis=-1)
+    words_k = jnp.where(keep[..., None], jnp.take_along_axis(words, cells[..., None], axis=1), 0)
+    bins_k = jnp.where(keep[..., None], jnp.take_along_axis(bins, cells[..., None], axis=1), -1)
+    total = occupied.sum()
+    dropped = (total - keep.sum()) / jnp.maximum(total, 1)
+    return cells, words_k, bins_k, dropped.astype(jnp.float32)
+
+
 def candidate_loss(cand_logits: jax.Array, cands: jax.Array) -> dict[str, jax.Array]:
     """The candidate head (EncoderDecoder.candidate_logits) against `region_cands` (1 candidate, 0 ruled
     out, -1 ignored): sigmoid cross-entropy averaged over the labelled cells, their accuracy at 0,
@@ -194,11 +211,20 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
     region_weight = float(config.train.get("region_loss_weight", 1.0))
     cand_head = regions and bool(config.model.get("candidate_head", False))
     cand_weight = float(config.train.get("candidate_loss_weight", 1.0))
+    region_cells = int(config.train.get("region_cells", 0))
+    if region_cells < 0:
+        raise ValueError(f"train.region_cells must be >= 0 (0 = every grid cell), got {region_cells}")
 
     def train_step(state: TrainState, batch: dict[str, jax.Array]) -> tuple[TrainState, dict[str, jax.Array]]:
         rng = jax.random.fold_in(jax.random.key(seed + 1), state.step)
         targets = batch["dec_targets"]
         weights = (targets > 0).astype(jnp.float32)
+
+        region_words, region_bins, cells, extra = batch.get("region_words"), batch.get("region_bins"), None, {}
+        if regions and 0 < region_cells < region_words.shape[1]:
+            cells, region_words, region_bins, dropped = select_region_cells(region_words, region_bins,
+                                                                            region_cells)
+            extra = {"cells_dropped": dropped}
 
         def loss_fn(params):
             variables = {"params": params}
@@ -208,15 +234,15 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
                 mutable = ["batch_stats"]
             out = model.apply(variables, batch["image"], batch["enc_tokens"], batch["dec_inputs"], train=True,
                               rngs={"dropout": rng}, mutable=mutable,
-                              method=model.forward_with_regions if regions else None)
+                              **({"method": model.forward_with_regions, "region_cells": cells} if regions else {}))
             outputs, new_vars = out if mutable else (out, {})
             logits = outputs[0] if regions else outputs
             tok_loss, correct = cross_entropy(logits, targets, weights, label_smoothing, bin_sigma)
             loss = tok_loss.sum() / jnp.maximum(weights.sum(), 1.0)
             aux = {}
             if regions:  # dense grounding heads (EncoderDecoder.region_logits), added to the token loss
-                aux = region_losses(*outputs[1:4], batch["region_words"], batch["region_bins"],
-                                    batch["target_cell"], bin_sigma)
+                aux = region_losses(*outputs[1:4], region_words, region_bins, batch["target_cell"], bin_sigma)
+                aux.update(extra)
                 loss = loss + region_weight * (aux["word_loss"] + aux["box_loss"] + aux["target_loss"])
                 if cand_head:
                     aux.update(candidate_loss(outputs[4], batch["region_cands"]))

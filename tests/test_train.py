@@ -168,6 +168,30 @@ def test_region_losses_on_crafted_logits():
     assert float(none["target_loss"]) == 0.0  # no example with a target cell: nothing counted
 
 
+def test_select_region_cells_keeps_the_losses_of_the_full_grid():
+    words = np.zeros((2, 4, 2), np.int32)
+    bins = np.full((2, 4, 4), -1, np.int32)
+    words[0, 1], bins[0, 1] = (5, 6), (1, 2, 3, 4)  # example 0: cells 1 and 3 hold objects
+    bins[0, 3] = (10, 20, 30, 40)  # (an object without words still has a box)
+    for c in (0, 1, 2):  # example 1: cells 0, 1, 2
+        words[1, c], bins[1, c] = (7 + c, 0), (c, c, c + 5, c + 5)
+    cells, w3, b3, dropped = train.select_region_cells(jnp.asarray(words), jnp.asarray(bins), 3)
+    assert np.asarray(cells).tolist()[1] == [0, 1, 2] and np.asarray(cells).tolist()[0][:2] == [1, 3]
+    assert float(dropped) == 0.0 and np.asarray(b3)[0, 2].tolist() == [-1] * 4  # the padding cell is empty
+    assert not np.asarray(w3)[0, 2].any()
+    rng = np.random.default_rng(0)
+    wl, bl, tl = rng.normal(size=(2, 4, 12)), rng.normal(size=(2, 4, 4, 50)), rng.normal(size=(2, 4))
+    full = train.region_losses(jnp.asarray(wl), jnp.asarray(bl), jnp.asarray(tl), words, bins, jnp.array([1, 2]), 2.0)
+    take = lambda x: np.take_along_axis(x, np.asarray(cells).reshape(2, 3, *[1] * (x.ndim - 2)), 1)  # noqa: E731
+    sub = train.region_losses(jnp.asarray(take(wl)), jnp.asarray(take(bl)), jnp.asarray(tl), w3, b3,
+                              jnp.array([1, 2]), 2.0)
+    for k in full:
+        np.testing.assert_allclose(float(sub[k]), float(full[k]), rtol=1e-6, err_msg=k)
+    # fewer cells than objects: the first two of example 1 are kept, one of five objects is left out
+    cells2, _, _, dropped2 = train.select_region_cells(jnp.asarray(words), jnp.asarray(bins), 2)
+    assert np.asarray(cells2).tolist() == [[1, 3], [0, 1]] and abs(float(dropped2) - 1 / 5) < 1e-6
+
+
 def test_candidate_loss_on_crafted_logits():
     cands = jnp.array([[1, 0, -1], [-1, -1, -1], [0, 0, 1]])  # row 1: nothing labelled
     logits = jnp.array([[2.0, -2.0, 50.0], [9.0, 9.0, 9.0], [0.5, -1.0, -3.0]])
@@ -207,3 +231,10 @@ def test_region_heads_train_and_leave_inference_unchanged():
     np.testing.assert_allclose(np.asarray(plain), np.asarray(logits), rtol=1e-5, atol=1e-5)
     assert words.shape == (8, grid * grid, 1104) and bins.shape == (8, grid * grid, 4, 1000)
     assert target.shape == (8, grid * grid) and cand.shape == (8, grid * grid)
+    # on chosen cells (train.region_cells): those cells' word and box logits, the pointer over all
+    cells = jnp.array([[3, 0]] * 8, jnp.int32)
+    _, w2, b2, t2, _ = model.apply({"params": new.params}, *args, method=model.forward_with_regions,
+                                   region_cells=cells)
+    np.testing.assert_allclose(np.asarray(w2), np.asarray(words)[:, [3, 0]], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(b2), np.asarray(bins)[:, [3, 0]], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(t2), np.asarray(target), rtol=1e-5, atol=1e-5)

@@ -292,7 +292,7 @@ class EncoderDecoder(nn.Module):
                 self.candidate_logits(enc_out, images.shape[1])
         return self.decode(dec_inputs, enc_out, enc_mask, train=train)
 
-    def region_logits(self, enc_out: jnp.ndarray, image_size: int
+    def region_logits(self, enc_out: jnp.ndarray, image_size: int, cells: jnp.ndarray | None = None
                       ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
         """Dense grounding heads on the encoder's image tokens (config.region_heads; training only).
 
@@ -304,15 +304,20 @@ class EncoderDecoder(nn.Module):
         object: the space the request's tokens live in. The pointer needs the encoder to match
         the prompt's words (or region) to the image cells: the binding a Guesser trained from
         scratch otherwise learns last.
+
+        cells int32 [B, K] (optional): word and bin logits for those cells only ([B, K, V] and
+        [B, K, 4, NUM_BINS]; the pointer stays over all N): the cells that hold objects
+        (train.select_region_cells), a few of the N, where those two heads cost most of their FLOPs.
         """
         img = self._image_tokens(enc_out, image_size)
-        n = img.shape[1]
+        target = self.region_target_proj(img)[..., 0].astype(jnp.float32)
+        if cells is not None:
+            img = jnp.take_along_axis(img, cells[..., None], axis=1)
+        b, n, d = img.shape
         embedding = self.token_embed.embedding.astype(img.dtype)
         words = jnp.einsum("bnd,vd->bnv", img, embedding, preferred_element_type=jnp.float32)
-        b, _, d = img.shape
         q = self.region_box_proj(img).reshape(b, n, 4, d)
         bins = embedding[BIN_OFFSET:BIN_OFFSET + NUM_BINS]
-        target = self.region_target_proj(img)[..., 0].astype(jnp.float32)
         return words, jnp.einsum("bncd,vd->bncv", q, bins, preferred_element_type=jnp.float32), target
 
     def candidate_logits(self, enc_out: jnp.ndarray, image_size: int) -> jnp.ndarray:
@@ -329,14 +334,15 @@ class EncoderDecoder(nn.Module):
         return enc_out[:, :(image_size // resnet_stride(self.config.resnet_stages)) ** 2]
 
     def forward_with_regions(self, images: jnp.ndarray, enc_tokens: jnp.ndarray, dec_inputs: jnp.ndarray,
-                             *, train: bool = False) -> tuple[jnp.ndarray, ...]:
-        """`__call__` plus `region_logits` from the same encoder pass:
+                             *, train: bool = False, region_cells: jnp.ndarray | None = None
+                             ) -> tuple[jnp.ndarray, ...]:
+        """`__call__` plus `region_logits` (on `region_cells` if given) from the same encoder pass:
         (logits, word_logits, bin_logits, target_logits), then candidate_logits with
         config.candidate_head."""
         enc_out, enc_mask = self.encode(images, enc_tokens, train=train)
         cands = (self.candidate_logits(enc_out, images.shape[1]),) if self.config.get("candidate_head", False) else ()
         return (self.decode(dec_inputs, enc_out, enc_mask, train=train),
-                *self.region_logits(enc_out, images.shape[1]), *cands)
+                *self.region_logits(enc_out, images.shape[1], region_cells), *cands)
 
 
 def build_model(model_config: ml_collections.ConfigDict) -> EncoderDecoder:
