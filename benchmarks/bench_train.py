@@ -1,6 +1,11 @@
 """Train-step throughput, compile time and model FLOPs utilisation (MFU) for a config on this machine.
 
   python benchmarks/bench_train.py --config configs/tabletop_tiny.py [--batch 32] [--steps 20]
+  python benchmarks/bench_train.py --enc_len 48 --dec_len 8 --vs "train.region_cells=0" --vs "model.dropout=0.0"
+
+--vs adds arms (space-separated config overrides on top of the command line's): each compiles its own
+step, and their timed steps interleave (arm 1, arm 2, ..., arm 1, ...), so a machine whose speed drifts
+(a shared VM) slows every arm alike; the table then compares like with like.
 
 MFU = (model FLOPs per step from XLA's cost analysis of the compiled train step) / step time, divided by
 the peak measured in the same run: the best of several f32 matmuls (n x n @ n x n, jitted, timed after
@@ -38,27 +43,10 @@ def matmul_peak(dtype=jnp.float32, sizes=(512, 1024, 2048), reps=10) -> tuple[fl
     return best, best_n
 
 
-def main(argv=None) -> int:
-    argv, overrides = config_lib.split_config_args(sys.argv[1:] if argv is None else argv)
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default="configs/tabletop_tiny.py")
-    p.add_argument("--batch", type=int, default=None, help="default: config.data.batch_size")
-    p.add_argument("--steps", type=int, default=20)
-    p.add_argument("--enc_len", type=int, default=None,
-                   help="encoder text width (a length bucket); default model.max_enc_text_len")
-    p.add_argument("--dec_len", type=int, default=None, help="decoder width; default model.max_dec_len")
-    a = p.parse_args(argv)
-    config = config_lib.config_from_cli(a.config, overrides)
-    m = config.model
-    bs = a.batch or config.data.batch_size
-    enc_len, dec_len = a.enc_len or m.max_enc_text_len, a.dec_len or m.max_dec_len
-    if not (0 < enc_len <= m.max_enc_text_len and 0 < dec_len <= m.max_dec_len):
-        p.error(f"--enc_len / --dec_len must be in [1, {m.max_enc_text_len}] / [1, {m.max_dec_len}]")
-    model = build_model(m)
-    tx, schedule = optim.make_optimizer(config.optim, 1000)
-    state = train.init_state(model, tx, config, jax.random.key(0))
-    step = jax.jit(train.make_train_step(model, tx, schedule, config), donate_argnums=0)
-    rng = np.random.default_rng(0)
+def synthetic_batch(m, bs: int, enc_len: int, dec_len: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """Random tokens and images of the config's shapes; region targets with 3-7 objects per image, as in the
+    tabletop world."""
+    rng = np.random.default_rng(seed)
     V = min(m.vocab_size, 1200)
     batch = {"image": rng.uniform(-1, 1, (bs, m.image_size, m.image_size, 3)).astype(np.float32),
              "enc_tokens": rng.integers(4, V, (bs, enc_len)).astype(np.int32),
@@ -67,36 +55,83 @@ def main(argv=None) -> int:
              "task_id": np.zeros(bs, np.int32)}
     if m.get("region_heads", False):  # the region heads' targets (input_pipeline.region_targets)
         n = image_grid(m) ** 2
-        objects = rng.random((bs, n)) < 0.3
+        objects = np.zeros((bs, n), bool)
+        for b in range(bs):
+            objects[b, rng.choice(n, min(n, int(rng.integers(3, 8))), replace=False)] = True
         words = rng.integers(4, V, (bs, n, REGION_WORDS))
         batch["region_words"] = np.where(objects[..., None], words, 0).astype(np.int32)
         batch["region_bins"] = np.where(objects[..., None], rng.integers(0, 1000, (bs, n, 4)), -1).astype(np.int32)
         batch["target_cell"] = rng.integers(0, n, bs).astype(np.int32)
         if m.get("candidate_head", False):  # 1 / 0 = still a candidate or not, -1 = no object in the cell
             batch["region_cands"] = np.where(objects, rng.integers(0, 2, (bs, n)), -1).astype(np.int32)
+    return batch
+
+
+def build_arm(config, bs: int, enc_len: int, dec_len: int) -> dict:
+    """One compiled train step with its state and batch, compile seconds and XLA's FLOPs per step."""
+    m = config.model
+    model = build_model(m)
+    tx, schedule = optim.make_optimizer(config.optim, 1000)
+    state = train.init_state(model, tx, config, jax.random.key(0))
+    step = jax.jit(train.make_train_step(model, tx, schedule, config), donate_argnums=0)
+    batch = synthetic_batch(m, bs, enc_len, dec_len)
     t = time.perf_counter()
     compiled = step.lower(state, batch).compile()
     compile_s = time.perf_counter() - t
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
-    flops = float(cost.get("flops", float("nan")))
-    state, metrics = compiled(state, batch)
+    state, metrics = compiled(state, batch)  # warm-up
     jax.block_until_ready(metrics["loss"])
-    times = []
+    return {"step": compiled, "state": state, "batch": batch, "compile_s": compile_s,
+            "flops": float(cost.get("flops", float("nan"))), "times": [], "loss": float(metrics["loss"])}
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="configs/tabletop_tiny.py")
+    p.add_argument("--batch", type=int, default=None, help="default: config.data.batch_size")
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--enc_len", type=int, default=None,
+                   help="encoder text width (a length bucket); default model.max_enc_text_len")
+    p.add_argument("--dec_len", type=int, default=None, help="decoder width; default model.max_dec_len")
+    p.add_argument("--vs", action="append", default=[], metavar="OVERRIDES",
+                   help="another arm: 'k=v k2=v2' config overrides (repeatable); steps interleave across arms")
+    rest, overrides = config_lib.split_config_args(argv)
+    a = p.parse_args(rest)
+    arms = {"base" + (" " + " ".join(o.removeprefix("--config.") for o in overrides) if overrides else ""): overrides}
+    for spec in a.vs:
+        arms[spec] = overrides + [f"--config.{kv}" for kv in spec.split()]
+    built = {}
+    for name, ov in arms.items():
+        config = config_lib.config_from_cli(a.config, ov)
+        m = config.model
+        bs = a.batch or config.data.batch_size
+        enc_len, dec_len = a.enc_len or m.max_enc_text_len, a.dec_len or m.max_dec_len
+        if not (0 < enc_len <= m.max_enc_text_len and 0 < dec_len <= m.max_dec_len):
+            p.error(f"--enc_len / --dec_len must be in [1, {m.max_enc_text_len}] / [1, {m.max_dec_len}]")
+        built[name] = build_arm(config, bs, enc_len, dec_len)
+        built[name]["bs"] = bs
     for _ in range(a.steps):
-        t = time.perf_counter()
-        state, metrics = compiled(state, batch)
-        jax.block_until_ready(metrics["loss"])
-        times.append(time.perf_counter() - t)
-    step_s = float(np.median(times))
+        for arm in built.values():
+            t = time.perf_counter()
+            arm["state"], metrics = arm["step"](arm["state"], arm["batch"])
+            jax.block_until_ready(metrics["loss"])
+            arm["times"].append(time.perf_counter() - t)
     peak, n = matmul_peak()
-    achieved = flops / step_s
-    print(f"| {a.config} enc {enc_len} dec {dec_len} | {jax.devices()[0].device_kind} x{jax.device_count()} | "
-          f"{bs} | {step_s * 1e3:.1f} | "
-          f"{bs / step_s:.0f} | {compile_s:.1f} | {flops / bs / 1e9:.3f} | {achieved / 1e9:.1f} | "
-          f"{peak / 1e9:.1f} (n={n}) | {100 * achieved / peak:.1f}% |")
-    print("columns: config | device | batch | step ms (median) | examples/s | compile s | GFLOP/example "
-          "(fwd+bwd, XLA cost analysis) | achieved GFLOP/s | measured f32 matmul peak GFLOP/s | MFU")
+    print("| arm | device | batch | enc / dec | step ms (median) | examples/s | compile s | GFLOP/example | "
+          "achieved GFLOP/s | f32 matmul peak GFLOP/s | MFU | first loss |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, arm in built.items():
+        step_s = float(np.median(arm["times"]))
+        achieved = arm["flops"] / step_s
+        bs = arm["bs"]
+        print(f"| {name} | {jax.devices()[0].device_kind} x{jax.device_count()} | {bs} | "
+              f"{arm['batch']['enc_tokens'].shape[1]} / {arm['batch']['dec_inputs'].shape[1]} | "
+              f"{step_s * 1e3:.1f} | {bs / step_s:.0f} | {arm['compile_s']:.1f} | {arm['flops'] / bs / 1e9:.3f} | "
+              f"{achieved / 1e9:.1f} | {peak / 1e9:.1f} (n={n}) | {100 * achieved / peak:.1f}% | {arm['loss']:.6f} |")
+    print(f"config {a.config}; FLOPs from XLA's cost analysis of the compiled step (fwd+bwd); the peak is the "
+          f"best jitted f32 n x n matmul of this run; first loss = the warm-up step's")
     return 0
 
 

@@ -57,6 +57,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.eval_every = 500
     c.train.eval_batches = 8
     c.train.ckpt_every = 500
+    # JAX's persistent compilation cache (a directory; "" = off): resumed runs and later rounds with the
+    # same shapes skip recompiling (train.enable_compile_cache)
+    c.train.compile_cache = ""
     c.train.keep_ckpts = 3
     c.train.best_metric = "val/guesser_success"
     c.train.init_from = ""  # a checkpoint (workdir or step dir) whose params start a fresh run (train.warm_start)

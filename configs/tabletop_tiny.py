@@ -75,6 +75,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.train.eval_every = 550
     c.train.eval_batches = 4
     c.train.ckpt_every = 550
+    # ~9 batch shapes at ~25 s of compiling each: a resumed run, R1 / R2 and sweep arms reuse them
+    c.train.compile_cache = "~/.cache/sinvig_jax/xla"
     c.train.label_smoothing = 0.0
     c.train.bin_label_sigma = 10.0
 
@@ -89,4 +91,5 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.data.batch_size = 8
         c.data.num_workers = 0
         c.data.bucket_window = 0  # one batch shape: one compile
+        c.train.compile_cache = ""  # tests and quick checks leave no cache behind
     return c

@@ -50,6 +50,21 @@ class NonFiniteLossError(RuntimeError):
 # --------------------------------------------------------------------------------------------------
 # Mesh and shardings
 # --------------------------------------------------------------------------------------------------
+def enable_compile_cache(path: str) -> str:
+    """Turns on JAX's persistent compilation cache in `path` (train.compile_cache), unless the process
+    already has one (JAX_COMPILATION_CACHE_DIR or jax.config): a resumed run, the next self-evolution
+    round or a sweep's next arm loads the train and eval programs it compiled before instead of
+    compiling them again (~25 s each per batch shape at tabletop_tiny). Returns the directory in use."""
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return current
+    path = os.path.expanduser(path)
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path
+
+
 def make_mesh(mesh_config: ml_collections.ConfigDict, devices=None) -> jax.sharding.Mesh:
     devices = jax.devices() if devices is None else devices
     n = len(devices)
@@ -370,6 +385,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
 
     os.makedirs(workdir, exist_ok=True)
     is_main = jax.process_index() == 0
+    if config.train.get("compile_cache"):
+        log.info("persistent compilation cache: %s", enable_compile_cache(str(config.train.compile_cache)))
 
     # -- mesh ------------------------------------------------------------------------------------
     mesh = make_mesh(config.mesh)

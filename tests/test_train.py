@@ -85,6 +85,24 @@ def test_data_parallel_and_fsdp_match_one_device():
     assert any("fsdp" in tuple(x.sharding.spec) for x in mu)
 
 
+def test_enable_compile_cache_keeps_one_already_in_use(tmp_path):
+    from jax.experimental.compilation_cache import compilation_cache
+
+    keys = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
+    before = {k: getattr(jax.config, k) for k in keys}
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        d = train.enable_compile_cache(str(tmp_path / "cache"))
+        assert d == str(tmp_path / "cache") and (tmp_path / "cache").is_dir()
+        assert jax.config.jax_compilation_cache_dir == d
+        assert train.enable_compile_cache(str(tmp_path / "other")) == d  # the process's cache stays
+        assert not (tmp_path / "other").exists()
+    finally:
+        for k, v in before.items():
+            jax.config.update(k, v)
+        compilation_cache.reset_cache()
+
+
 def test_mesh_errors():
     with pytest.raises(ValueError, match="does not match"):
         train.make_mesh(ml_collections.ConfigDict({"data": 3, "fsdp": 1}))
