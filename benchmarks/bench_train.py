@@ -111,7 +111,6 @@ def main(argv=None) -> int:
         if not (0 < enc_len <= m.max_enc_text_len and 0 < dec_len <= m.max_dec_len):
             p.error(f"--enc_len / --dec_len must be in [1, {m.max_enc_text_len}] / [1, {m.max_dec_len}]")
         built[name] = build_arm(config, bs, enc_len, dec_len)
-        built[name]["bs"] = bs
     for _ in range(a.steps):
         for arm in built.values():
             t = time.perf_counter()
@@ -125,7 +124,7 @@ def main(argv=None) -> int:
     for name, arm in built.items():
         step_s = float(np.median(arm["times"]))
         achieved = arm["flops"] / step_s
-        bs = arm["bs"]
+        bs = arm["batch"]["image"].shape[0]
         print(f"| {name} | {jax.devices()[0].device_kind} x{jax.device_count()} | {bs} | "
               f"{arm['batch']['enc_tokens'].shape[1]} / {arm['batch']['dec_inputs'].shape[1]} | "
               f"{step_s * 1e3:.1f} | {bs / step_s:.0f} | {arm['compile_s']:.1f} | {arm['flops'] / bs / 1e9:.3f} | "

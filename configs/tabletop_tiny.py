@@ -35,7 +35,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # larger dialogue gain over the request alone (+5.4, +7.4 points against +3.6, +4.6).
     c.model.candidate_head = True
     # The word and box heads on the cells that hold objects only (at most 7 of the 36 here, so the losses
-    # are those of the full grid): 15% less step time at a Guesser batch's widths (BENCHMARKS.md).
+    # are those of the full grid): 17% less step time at a Guesser batch's widths (BENCHMARKS.md).
     c.train.region_cells = 8
     # The world's native 96 px (6x6 = 36 image tokens) instead of 64 px (4x4): on held-out scenes the
     # ResNet tells the object categories apart 82% of the time at 96 px against 54% at 64 px

@@ -50,21 +50,6 @@ class NonFiniteLossError(RuntimeError):
 # --------------------------------------------------------------------------------------------------
 # Mesh and shardings
 # --------------------------------------------------------------------------------------------------
-def enable_compile_cache(path: str) -> str:
-    """Turns on JAX's persistent compilation cache in `path` (train.compile_cache), unless the process
-    already has one (JAX_COMPILATION_CACHE_DIR or jax.config): a resumed run, the next self-evolution
-    round or a sweep's next arm loads the train and eval programs it compiled before instead of
-    compiling them again (~25 s each per batch shape at tabletop_tiny). Returns the directory in use."""
-    current = jax.config.jax_compilation_cache_dir
-    if current:
-        return current
-    path = os.path.expanduser(path)
-    os.makedirs(path, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    return path
-
-
 def make_mesh(mesh_config: ml_collections.ConfigDict, devices=None) -> jax.sharding.Mesh:
     devices = jax.devices() if devices is None else devices
     n = len(devices)
@@ -235,11 +220,10 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
         targets = batch["dec_targets"]
         weights = (targets > 0).astype(jnp.float32)
 
-        region_words, region_bins, cells, extra = batch.get("region_words"), batch.get("region_bins"), None, {}
+        region_words, region_bins, cells = batch.get("region_words"), batch.get("region_bins"), None
         if regions and 0 < region_cells < region_words.shape[1]:
             cells, region_words, region_bins, dropped = select_region_cells(region_words, region_bins,
                                                                             region_cells)
-            extra = {"cells_dropped": dropped}
 
         def loss_fn(params):
             variables = {"params": params}
@@ -257,7 +241,8 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
             aux = {}
             if regions:  # dense grounding heads (EncoderDecoder.region_logits), added to the token loss
                 aux = region_losses(*outputs[1:4], region_words, region_bins, batch["target_cell"], bin_sigma)
-                aux.update(extra)
+                if cells is not None:
+                    aux["cells_dropped"] = dropped
                 loss = loss + region_weight * (aux["word_loss"] + aux["box_loss"] + aux["target_loss"])
                 if cand_head:
                     aux.update(candidate_loss(outputs[4], batch["region_cands"]))
@@ -376,6 +361,21 @@ def evaluate_val(variables, eval_step, grounder, val_batches, tok_batches) -> di
 # --------------------------------------------------------------------------------------------------
 # main
 # --------------------------------------------------------------------------------------------------
+def enable_compile_cache(path: str) -> str:
+    """Turns on JAX's persistent compilation cache in `path` (train.compile_cache), unless the process
+    already has one (JAX_COMPILATION_CACHE_DIR or jax.config): a resumed run, the next self-evolution
+    round or a sweep's next arm loads the train and eval programs it compiled before instead of
+    compiling them again (~25 s each per batch shape at tabletop_tiny). Returns the directory in use."""
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return current
+    path = os.path.expanduser(path)
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path
+
+
 def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | None = None) -> dict[str, Any]:
     """Trains (or resumes) in `workdir`; returns the final metrics. `stop_after` ends early at that step
     (tests use it to simulate an interrupted run)."""
