@@ -22,7 +22,13 @@ mixture proportions, cheap checkpoints) and never puts several examples of one i
 Weight 0 disables a task. `expand_record` instead returns every enabled task's example at once
 (stop: both 'yes' and 'no'); evaluation uses that form.
 
-All randomness of an example (task, turn k) is drawn from `np.random.default_rng((seed,
+Horizontal flips (`data.hflip` = p, training only; 0 by default): with probability p an example's
+record is mirrored first (`hflip_record`): the image, every box, and the words left / right /
+leftmost / rightmost in the request, the turns and the caption (not their non-spatial senses: "right
+now", "sounds right"), as referring-expression training usually augments. The scene graph in
+`meta` stays in the original frame (nothing here reads its geometry); `meta["hflip"]` marks the copy.
+
+All randomness of an example (task, turn k, flip) is drawn from `np.random.default_rng((seed,
 crc32(source), epoch, record_index))`, so it is the same whatever the worker count or host.
 
 Mixture (`config.data.mixture`, {record file stem in data.dir: weight}): weights are EPOCHS PER
@@ -80,9 +86,11 @@ handler: `ocp.args.Composite(..., data=grain.checkpoint.CheckpointSave(it))` to 
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import logging
 import os
+import re
 import sys
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
@@ -129,17 +137,48 @@ def preprocess_image(image: bytes | Image.Image, size: int) -> np.ndarray:
     return _to_array(image, size)
 
 
-def _record_image(record: rec_lib.Record, size: int) -> np.ndarray:
+def _record_image(record: rec_lib.Record, size: int, flipped: bool = False) -> np.ndarray:
     try:
         img = Image.open(io.BytesIO(record.image))
         if img.size != (record.width, record.height):
             raise rec_lib.InvalidRecordError(f"record {record.name}: image is {img.size[0]}x{img.size[1]} "
                                              f"but record says {record.width}x{record.height}")
-        return _to_array(img, size)
+        arr = _to_array(img, size)
+        return np.ascontiguousarray(arr[:, ::-1]) if flipped else arr
     except rec_lib.InvalidRecordError:
         raise
     except Exception as e:  # PIL raises many types for truncated / garbage bytes
         raise rec_lib.InvalidRecordError(f"record {record.name}: image does not decode ({e})") from e
+
+
+# -- horizontal flips ----------------------------------------------------------------------------
+
+_MIRRORED = {"left": "right", "right": "left", "leftmost": "rightmost", "rightmost": "leftmost"}
+# "right" as in "right now", "right away", "that sounds right", "all right", "that's right" is not a side
+_SIDE_WORD = re.compile(r"\b(leftmost|rightmost|left|(?<!sounds )(?<!that's )(?<!thats )(?<!all )(?<!is )"
+                        r"right(?! now)(?! away))\b", re.IGNORECASE)
+
+
+def mirror_text(text: str) -> str:
+    """`text` as said about the mirrored image: left <-> right, leftmost <-> rightmost (case kept)."""
+    def swap(m: re.Match) -> str:
+        word = m.group(1)
+        out = _MIRRORED[word.lower()]
+        return out.upper() if word.isupper() else out.capitalize() if word[0].isupper() else out
+    return _SIDE_WORD.sub(swap, text)
+
+
+def hflip_record(record: rec_lib.Record) -> rec_lib.Record:
+    """The record of the mirrored image: boxes x -> width - x, side words swapped (`mirror_text`).
+    The image bytes stay as stored; decode with `_record_image(..., flipped=True)`."""
+    boxes = record.boxes.copy()
+    boxes[:, 0] = record.width - record.boxes[:, 2]
+    boxes[:, 2] = record.width - record.boxes[:, 0]
+    meta = dict(record.meta) if isinstance(record.meta, dict) else {}
+    meta["hflip"] = not meta.get("hflip", False)
+    return dataclasses.replace(record, boxes=boxes, request=mirror_text(record.request),
+                               turns=[(mirror_text(q), mirror_text(a)) for q, a in record.turns],
+                               caption=mirror_text(record.caption), meta=meta)
 
 
 # -- examples ------------------------------------------------------------------------------------
@@ -449,6 +488,12 @@ def sample_example(record: rec_lib.Record, tokenizer: tk.Tokenizer, config, rng:
     tasks = [t for t in weights if _applicable(record, t)]
     if not tasks:
         return None
+    p_flip = float(config.data.get("hflip", 0.0))
+    if not 0.0 <= p_flip <= 1.0:
+        raise ValueError(f"config.data.hflip must be a probability in [0, 1], got {p_flip}")
+    flipped = bool(p_flip) and rng.random() < p_flip  # no draw at 0: the unflipped streams stay as they were
+    if flipped:
+        record = hflip_record(record)
     p = np.asarray([weights[t] for t in tasks])
     task = tasks[int(rng.choice(len(tasks), p=p / p.sum()))]
     n = len(record.turns)
@@ -459,7 +504,7 @@ def sample_example(record: rec_lib.Record, tokenizer: tk.Tokenizer, config, rng:
     else:
         k = n
     size, max_enc, max_dec = _shapes(config)
-    ex = _make_example(record, task, k, _record_image(record, size), tokenizer, max_enc, max_dec)
+    ex = _make_example(record, task, k, _record_image(record, size, flipped), tokenizer, max_enc, max_dec)
     return _with_regions([ex], record, tokenizer, config)[0]
 
 

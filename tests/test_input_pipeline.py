@@ -521,3 +521,45 @@ def test_region_targets_are_added_only_with_region_heads(tokenizer):
     # a caption does not
     by_task = {ip.TASKS[int(e["task_id"])]: int(e["target_cell"]) for e in exs}
     assert by_task == {Task.GUESSER: 2 * 4 + 2, Task.CAPTION: -1}
+
+
+# -- horizontal flips ----------------------------------------------------------------------------
+def test_mirror_text_swaps_sides_only():
+    assert ip.mirror_text("is it the one on the left?") == "is it the one on the right?"
+    assert ip.mirror_text("the second cup from the Right, left of the bowl") == \
+        "the second cup from the Left, right of the bowl"
+    assert ip.mirror_text("LEFTMOST or rightmost?") == "RIGHTMOST or leftmost?"
+    # non-spatial senses of "right", and words that only contain a side word, stay
+    for s in ("that sounds right, yes.", "the cup would be handy right now.", "all right", "brightly lit",
+              "lefty"):
+        assert ip.mirror_text(s) == s
+
+
+def test_hflip_mirrors_image_boxes_text_and_region_targets(tokenizer):
+    meta = {"candidates0": [0, 1], "dialogue": [{"after": [1]}]}
+    rec = _record(turns=[("is it on the left?", "no, on the right")], request="the bowl on the right",
+                  caption="a cup left of a bowl, right now", meta=meta)
+    flip = ip.hflip_record(rec)
+    np.testing.assert_array_equal(flip.boxes, [[14, 2, 22, 8], [2, 4, 12, 14]])  # width 24: x -> 24 - x
+    assert flip.request == "the bowl on the left" and flip.turns == [("is it on the right?", "no, on the left")]
+    assert flip.caption == "a cup right of a bowl, right now" and flip.meta["hflip"] and "hflip" not in rec.meta
+    twice = ip.hflip_record(flip)
+    np.testing.assert_array_equal(twice.boxes, rec.boxes)
+    assert (twice.request, twice.turns, twice.caption) == (rec.request, rec.turns, rec.caption)
+    # data.hflip=1: every example is the mirrored one, image included; 0 leaves the stream untouched
+    c = _config(".", {"a": 1.0}, tasks={"guesser": 1.0})
+    c.model.resnet_stages = 2  # 4x4 grid
+    c.model.region_heads = True
+    plain = ip.sample_example(rec, tokenizer, c, np.random.default_rng(3))
+    c.data.hflip = 1.0
+    mirrored = ip.sample_example(rec, tokenizer, c, np.random.default_rng(3))
+    np.testing.assert_array_equal(mirrored["image"], plain["image"][:, ::-1])
+    assert mirrored["dec_targets"][:4].tolist() == tk.box_to_token_ids([2, 4, 12, 14], 24, 16)
+    assert plain["dec_targets"][:4].tolist() == tk.box_to_token_ids([12, 4, 22, 14], 24, 16)
+    assert int(plain["target_cell"]) == 2 * 4 + 2 and int(mirrored["target_cell"]) == 2 * 4 + 1
+    text, text_m = _enc_text(tokenizer, plain), _enc_text(tokenizer, mirrored)
+    assert "bowlontheright" in text and "isitontheleft?human:no,ontheright" in text
+    assert "bowlontheleft" in text_m and "isitontheright?human:no,ontheleft" in text_m
+    c.data.hflip = 1.5
+    with pytest.raises(ValueError, match="hflip"):
+        ip.sample_example(rec, tokenizer, c, np.random.default_rng(3))

@@ -37,7 +37,7 @@ class Role:
     """One checkpoint loaded for inference. `model` holds the jitted calls; `variables` the weights."""
 
     name: str  # display name (the workdir's base name unless given)
-    path: str
+    path: str  # as given (relative paths stay relative: results files carry no machine paths)
     config: ml_collections.ConfigDict
     variables: Any
     step: int
@@ -114,7 +114,7 @@ def load_role(path: str, *, name: str | None = None, tokenizer_path: str | None 
         if tok.vocab_size > int(config.model.vocab_size):
             raise ValueError(f"tokenizer has {tok.vocab_size} ids but {path}'s model.vocab_size is "
                              f"{config.model.vocab_size}: wrong --tokenizer?")
-        _LOADED[key] = Role(name=name or os.path.basename(os.path.normpath(path)), path=os.path.abspath(path),
+        _LOADED[key] = Role(name=name or os.path.basename(os.path.normpath(path)), path=os.path.normpath(path),
                             config=config, variables=variables, step=int(step), tokenizer=tok,
                             model=_role_model(config, tok))
     role = _LOADED[key]
