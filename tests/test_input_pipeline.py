@@ -255,11 +255,13 @@ def test_deterministic_and_seed_dependent(tokenizer, tmp_path):
     assert (other != np.concatenate([b["record_index"] for b in _take(make(0), 2)])).any()
 
 
-def test_state_restores_the_next_batch(tokenizer, tmp_path):
+@pytest.mark.parametrize("hflip", [0.0, 0.5])
+def test_state_restores_the_next_batch(tokenizer, tmp_path, hflip):
     _write(tmp_path / "a.arrayrecord", 10, "a")
     rec_lib.write_records(tmp_path / "b.arrayrecord", [_record(0, source="b", image=b"not a png")]
                           + [_record(i, source="b") for i in range(1, 6)])
     cfg = _config(tmp_path, {"a": 1.0, "b": 1.0}, batch=4)
+    cfg.data.hflip = hflip  # flips are drawn from each example's own stream: resumed exactly too
     it = ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
     _take(it, 5)  # crosses epoch boundaries of both sources
     state = json.loads(json.dumps(it.get_state()))  # JSON-able, as grain's orbax handler stores it
