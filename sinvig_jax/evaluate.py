@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from sinvig_jax import metrics
+from sinvig_jax import metrics, setup_cli_logging
 from sinvig_jax.evaluators import EVALUATORS, default_evals
 from sinvig_jax.evaluators.common import ROLE_NAMES, EvalData, Role, RoleAssignment, load_role
 from sinvig_jax.prompts import Task
@@ -412,7 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_cli_logging()
     try:
         result = run(args, argv)
     except (FileNotFoundError, ValueError) as e:

@@ -32,7 +32,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from sinvig_jax import checkpoint as ckpt_lib
-from sinvig_jax import config_lib, optim
+from sinvig_jax import config_lib, optim, setup_cli_logging
 from sinvig_jax.input_pipeline import REGION_KEYS, TASKS  # task_id in batches indexes TASKS
 from sinvig_jax.metric_writers import MetricWriter
 from sinvig_jax.models import build_model
@@ -545,7 +545,7 @@ def main(argv=None) -> int:
     p.add_argument("--process_id", type=int, default=None)
     a = p.parse_args(argv)
     config = config_lib.config_from_cli(a.config, overrides)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_cli_logging()
     if a.multihost:
         jax.distributed.initialize(coordinator_address=a.coordinator, num_processes=a.num_processes,
                                    process_id=a.process_id)

@@ -244,3 +244,23 @@ def test_real_configs_load():
     for spec in ("configs/tabletop_tiny.py", "configs/tabletop_tiny.py:smoke", "configs/sinvig_huge.py"):
         c = config_lib.load_config(spec)
         assert c.model.vocab_size >= c.tokenizer.vocab_size
+
+
+def test_cli_logging_shows_project_info_lines_after_orbax_took_the_root_logger(capsys):
+    import logging
+
+    import orbax.checkpoint  # noqa: F401  (gives the root logger a WARNING handler first)
+
+    import sinvig_jax
+
+    root = logging.getLogger()
+    saved = (list(root.handlers), root.level)
+    try:
+        sinvig_jax.setup_cli_logging()
+        logging.getLogger("sinvig_jax.train").info("mesh of 8 devices")
+        logging.getLogger("some_library").info("chatter")
+        err = capsys.readouterr().err
+        assert "sinvig_jax.train INFO mesh of 8 devices" in err and "chatter" not in err
+    finally:
+        root.handlers[:], root.level = saved
+        logging.getLogger("sinvig_jax").setLevel(logging.NOTSET)
