@@ -849,6 +849,10 @@ def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int |
         if not lengths[-1]:
             raise ValueError(f"mixture source {path} holds no records")
     seed = int(config.data.shuffle_seed)
+    total = sum(w * n for (_, w, _), n in zip(sources, lengths, strict=True))
+    log.info("mixture: %s (weights are epochs per round: a bigger file takes a bigger share)", ", ".join(
+        f"{name} {n} records x {w:g} = {100 * w * n / total:.1f}% of examples"
+        for (name, w, _), n in zip(sources, lengths, strict=True)))
     index = mixture_index(lengths, [w for _, w, _ in sources],
                           [seed * 1_000_003 + _source_key(n) for n in names])
     ds = index[process_index::process_count].map(_ToExample(names, paths, tokenizer, config, seed))

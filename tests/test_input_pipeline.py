@@ -211,11 +211,14 @@ def test_mixture_index_proportions_and_epochs():
     assert sorted(b[:200, 1]) == list(range(200))  # the 0.1 source is covered once every 10 rounds
 
 
-def test_mixture_proportions_in_batches_and_weight_zero(tokenizer, tmp_path):
+def test_mixture_proportions_in_batches_and_weight_zero(tokenizer, tmp_path, caplog):
     _write(tmp_path / "gen.arrayrecord", 30, "gen")
     _write(tmp_path / "other.arrayrecord", 60, "other")
     cfg = _config(tmp_path, {"gen": 1.0, "other": 0.1, "missing": 0.0}, tasks={"guesser": 1.0}, batch=50)
-    it = ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+    with caplog.at_level(logging.INFO, logger="sinvig_jax.input_pipeline"):
+        it = ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+    # the share each source gets is logged: weights are epochs, so it depends on the files' sizes
+    assert "gen 30 records x 1 = 83.3% of examples, other 60 records x 0.1 = 16.7%" in caplog.text
     src = np.concatenate([b["source_id"] for b in _take(it, 20)])
     assert it.sources == [("gen", 1.0, 30), ("other", 0.1, 60)]  # weight 0: dropped, its file never opened
     assert abs(np.mean(src == 1) - 6 / 36) < 0.02
