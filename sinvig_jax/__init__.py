@@ -11,6 +11,9 @@ def setup_cli_logging(level: int = logging.INFO) -> None:
     `logging.basicConfig` alone is a no-op here: importing orbax (absl) already gives the root logger a
     handler, and its WARNING level hid every INFO line (mesh, resume, compile times).
     """
-    logging.basicConfig(level=logging.WARNING, format=_FORMAT, force=True)
+    root = logging.getLogger()
+    # Replace only plain stream handlers (a library's basicConfig); keep any other (e.g. pytest's capture).
+    if all(type(h) is logging.StreamHandler for h in root.handlers):
+        logging.basicConfig(level=logging.WARNING, format=_FORMAT, force=True)
     for name in ("sinvig_jax", "data_pipelines", "configs", "__main__"):
         logging.getLogger(name).setLevel(level)

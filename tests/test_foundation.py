@@ -256,6 +256,9 @@ def test_cli_logging_shows_project_info_lines_after_orbax_took_the_root_logger(c
     root = logging.getLogger()
     saved = (list(root.handlers), root.level)
     try:
+        # as a command line sees it: a library's basicConfig() left a plain stderr handler at WARNING
+        root.handlers[:] = [logging.StreamHandler()]
+        root.setLevel(logging.WARNING)
         sinvig_jax.setup_cli_logging()
         logging.getLogger("sinvig_jax.train").info("mesh of 8 devices")
         logging.getLogger("some_library").info("chatter")
