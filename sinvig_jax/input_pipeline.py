@@ -144,7 +144,7 @@ def _record_image(record: rec_lib.Record, size: int, flipped: bool = False) -> n
             raise rec_lib.InvalidRecordError(f"record {record.name}: image is {img.size[0]}x{img.size[1]} "
                                              f"but record says {record.width}x{record.height}")
         arr = _to_array(img, size)
-        return np.ascontiguousarray(arr[:, ::-1]) if flipped else arr
+        return arr[:, ::-1] if flipped else arr  # a view: batching copies it into the batch array
     except rec_lib.InvalidRecordError:
         raise
     except Exception as e:  # PIL raises many types for truncated / garbage bytes
@@ -849,10 +849,6 @@ def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int |
         if not lengths[-1]:
             raise ValueError(f"mixture source {path} holds no records")
     seed = int(config.data.shuffle_seed)
-    total = sum(w * n for (_, w, _), n in zip(sources, lengths, strict=True))
-    log.info("mixture: %s (weights are epochs per round: a bigger file takes a bigger share)", ", ".join(
-        f"{name} {n} records x {w:g} = {100 * w * n / total:.1f}% of examples"
-        for (name, w, _), n in zip(sources, lengths, strict=True)))
     index = mixture_index(lengths, [w for _, w, _ in sources],
                           [seed * 1_000_003 + _source_key(n) for n in names])
     ds = index[process_index::process_count].map(_ToExample(names, paths, tokenizer, config, seed))
@@ -876,7 +872,11 @@ def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int |
         # buffer a window so that the read overlaps the training steps on the previous one.
         per_worker = 2 if buckets is None else max(2, buckets[0])
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=per_worker))
-    return TrainIterator(iter(it), [(n, w, ln) for (n, w, _), ln in zip(sources, lengths, strict=True)])
+    train_it = TrainIterator(iter(it), [(n, w, ln) for (n, w, _), ln in zip(sources, lengths, strict=True)])
+    log.info("mixture: %s (weights are epochs per round: a bigger file takes a bigger share)", ", ".join(
+        f"{name} {n} records x {w:g} = {100 * w * n / train_it.examples_per_round:.1f}% of examples"
+        for name, w, n in train_it.sources))
+    return train_it
 
 
 # -- evaluation ----------------------------------------------------------------------------------
