@@ -1,19 +1,34 @@
 """Markdown table of a training run's curve from its metrics.jsonl.
 
   python benchmarks/curve_table.py workdirs/tabletop_r0 [--every 250]
+  python benchmarks/curve_table.py workdirs/tabletop_r0 --mean_from 1500 --keys train/region_target_acc
+
+With --mean_from STEP: instead of the table, the mean of each --keys metric over the logged steps >= STEP
+and the median logged examples/s of the whole run.
 """
 
 import argparse
 import json
 import os
+import statistics
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("workdir")
     p.add_argument("--every", type=int, default=250)
+    p.add_argument("--mean_from", type=int, default=None)
+    p.add_argument("--keys", default="train/region_target_acc,train/region_cand_acc")
     a = p.parse_args()
     rows = [json.loads(line) for line in open(os.path.join(a.workdir, "metrics.jsonl")) if line.strip()]
+    if a.mean_from is not None:
+        for key in a.keys.split(","):
+            vals = [r[key] for r in rows if key in r and r["step"] >= a.mean_from]
+            print(f"{key}: mean {statistics.fmean(vals):.3f} over {len(vals)} logged steps >= {a.mean_from}"
+                  if vals else f"{key}: not logged at steps >= {a.mean_from}")
+        speeds = [r["examples_per_s"] for r in rows if r.get("examples_per_s")]
+        print(f"examples/s: median {statistics.median(speeds):.1f} of {len(speeds)} logged windows")
+        return 0
     t0 = rows[0]["time"]
     train = {r["step"]: r for r in rows if "loss" in r}
     val = {r["step"]: r for r in rows if "val/guesser_success" in r}
