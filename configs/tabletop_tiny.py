@@ -43,6 +43,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # hence 1850 steps instead of 2950 in the same budget. Two seeds each (BENCHMARKS.md): val Guesser
     # SR 27.8% against 21.9%, test MT-VG 27.0% against 25.7% (within the seed spread).
     c.model.image_size = 96
+    # R0 underfits, so a cheaper step that also learns faster (ninth session, BENCHMARKS.md): no
+    # dropout, no NormFormer extras (post-attention and FFN-hidden LayerNorms, head scale) and an FFN
+    # of 2x d_model instead of 4x (1.46M -> 1.20M parameters). Two seeds each, the same 1850 steps:
+    # val Guesser SR 43.0 / 37.5% against 25.8 / 28.1%, test MT-VG 36.2 / 32.4% against 30.8 / 27.6%,
+    # at 53-55 examples/s against 46-48 (20-23 min wall here instead of 23-33).
+    c.model.dropout = 0.0
+    c.model.normformer = False
+    c.model.ffn_dim = 256
 
     c.tokenizer.path = "data/tabletop/tokenizer.model"
     c.tokenizer.vocab_size = 1536

@@ -11,7 +11,8 @@ a sharded trainer. OFA used (pretrained) BatchNorm; set norm='batch' or 'frozen_
 
 'tabletop_tiny' is sized for CPU training on the tabletop world (vocab 2048 = 4 specials +
 1000 bins + ~1000 text pieces): ResNet-18-style basic blocks, width 16, 3 stages on 64 px images
-(4x4 = 16 image tokens; configs/tabletop_tiny.py trains it at the world's native 96 px, 6x6),
+(4x4 = 16 image tokens; configs/tabletop_tiny.py trains it at the world's native 96 px, 6x6, with
+an FFN of 256, no dropout and no NormFormer extras),
 1.4M params, 0.56 GFLOP per training example at full lengths (16 + 96
 encoder, 32 decoder tokens; ~70% of it is the 96 encoder text tokens). Measured jitted AdamW
 train step at batch 32 on this project's 2 shared CPU cores: ~105 examples/s (300 ms/step) at
