@@ -4,13 +4,25 @@
   python benchmarks/curve_table.py workdirs/tabletop_r0 --mean_from 1500 --keys train/region_target_acc
 
 With --mean_from STEP: instead of the table, the mean of each --keys metric over the logged steps >= STEP
-and the median logged examples/s of the whole run.
+and the median logged examples/s of the whole run. The pointer and candidate metrics count only the
+logged batches that measured them: the trainer leaves them out of a batch without such labels, and
+metrics files written before it did (ninth session) show those batches as a loss of exactly 0, which
+is skipped here.
 """
 
 import argparse
 import json
 import os
 import statistics
+
+
+def measured(row: dict, key: str) -> bool:
+    """False for a pointer / candidate metric of a batch without such labels in an older metrics file
+    (its loss logged as exactly 0)."""
+    for kind in ("target", "cand"):
+        if key.startswith(f"train/region_{kind}_"):
+            return row.get(f"train/region_{kind}_loss") != 0.0
+    return True
 
 
 def main() -> int:
@@ -23,7 +35,7 @@ def main() -> int:
     rows = [json.loads(line) for line in open(os.path.join(a.workdir, "metrics.jsonl")) if line.strip()]
     if a.mean_from is not None:
         for key in a.keys.split(","):
-            vals = [r[key] for r in rows if key in r and r["step"] >= a.mean_from]
+            vals = [r[key] for r in rows if key in r and r["step"] >= a.mean_from and measured(r, key)]
             print(f"{key}: mean {statistics.fmean(vals):.3f} over {len(vals)} logged steps >= {a.mean_from}"
                   if vals else f"{key}: not logged at steps >= {a.mean_from}")
         speeds = [r["examples_per_s"] for r in rows if r.get("examples_per_s")]

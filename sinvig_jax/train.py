@@ -134,8 +134,9 @@ def region_losses(word_logits: jax.Array, bin_logits: jax.Array, target_logits: 
     location-bin cross-entropy of each coordinate (Gaussian soft targets of std `bin_sigma`
     bins when > 0), averaged over those cells' coordinates. target: per example with a
     `target_cell` (>= 0), cross-entropy of the pointer over the cells. Also the word-piece
-    accuracy of the argmax, the mean absolute bin error of the argmax box and the pointer's
-    accuracy.
+    accuracy of the argmax, the mean absolute bin error of the argmax box, the pointer's
+    accuracy and `target_n`, the number of examples with a pointer target (at 0 the target
+    metrics are 0 and mean nothing: `region_log_row` leaves them out).
     """
     logp = jax.nn.log_softmax(word_logits.astype(jnp.float32), -1)  # [B,N,V]
     wmask = (words > 0).astype(jnp.float32)  # [B,N,P]
@@ -162,7 +163,7 @@ def region_losses(word_logits: jax.Array, bin_logits: jax.Array, target_logits: 
     tden = jnp.maximum(tmask.sum(), 1.0)
     tacc = ((jnp.argmax(target_logits, -1) == target_cell) * tmask).sum() / tden
     return {"word_loss": word_loss, "box_loss": box_ce.sum() / denom, "target_loss": (tce * tmask).sum() / tden,
-            "word_acc": word_acc, "bin_err": bin_err, "target_acc": tacc}
+            "word_acc": word_acc, "bin_err": bin_err, "target_acc": tacc, "target_n": tmask.sum()}
 
 
 def select_region_cells(words: jax.Array, bins: jax.Array, k: int
@@ -185,7 +186,8 @@ def select_region_cells(words: jax.Array, bins: jax.Array, k: int
 def candidate_loss(cand_logits: jax.Array, cands: jax.Array) -> dict[str, jax.Array]:
     """The candidate head (EncoderDecoder.candidate_logits) against `region_cands` (1 candidate, 0 ruled
     out, -1 ignored): sigmoid cross-entropy averaged over the labelled cells, their accuracy at 0,
-    and the fraction of examples with labelled cells whose every cell is right."""
+    the fraction of examples with labelled cells whose every cell is right, and `cand_n`, the number
+    of labelled cells."""
     mask = (cands >= 0).astype(jnp.float32)
     labels = jnp.maximum(cands, 0).astype(jnp.float32)
     x = cand_logits.astype(jnp.float32)
@@ -194,7 +196,30 @@ def candidate_loss(cand_logits: jax.Array, cands: jax.Array) -> dict[str, jax.Ar
     right = ((x > 0) == (labels > 0)).astype(jnp.float32) * mask
     rows = (mask.sum(-1) > 0).astype(jnp.float32)
     exact = ((right.sum(-1) == mask.sum(-1)).astype(jnp.float32) * rows).sum() / jnp.maximum(rows.sum(), 1.0)
-    return {"cand_loss": bce.sum() / den, "cand_acc": right.sum() / den, "cand_exact": exact}
+    return {"cand_loss": bce.sum() / den, "cand_acc": right.sum() / den, "cand_exact": exact, "cand_n": mask.sum()}
+
+
+# Region metrics that only batches with labels of their kind measure: (metric prefix, count key).
+_LABELLED_REGION_METRICS = (("target_", "target_n"), ("cand_", "cand_n"))
+
+
+def region_log_row(metrics: dict[str, Any]) -> dict[str, Any]:
+    """The step's region metrics (the `region_*` keys of the train step's metrics, host values) as
+    `train/...` log fields. A batch without pointer targets (detection, caption) or without
+    candidate labels has no pointer or candidate metrics: they are left out of the row rather than
+    logged as 0, so a curve's mean over logged steps is over the batches that measured them, as the
+    per-task losses are. The counts themselves are not logged."""
+    counts = {key: metrics.get(f"region_{key}") for _, key in _LABELLED_REGION_METRICS}
+    row = {}
+    for k, v in metrics.items():
+        name = k[len("region_"):]
+        if not k.startswith("region_") or name in counts:
+            continue
+        if any(name.startswith(prefix) and counts[key] is not None and counts[key] == 0
+               for prefix, key in _LABELLED_REGION_METRICS):
+            continue
+        row[f"train/{k}"] = v
+    return row
 
 
 def task_sums(values: jax.Array, weights: jax.Array, task_id: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -502,7 +527,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                         f"(step {ckpt.latest_step()}) is intact. Lower optim.lr or check the data.")
                 dt = time.perf_counter() - t_log
                 row = {k: m[k] for k in ("loss", "accuracy", "grad_norm", "lr")}
-                row.update({f"train/{k}": v for k, v in m.items() if k.startswith("region_")})
+                row.update(region_log_row(m))
                 if n_log:
                     row.update(step_time_s=dt / n_log, examples_per_s=n_log * global_bs / dt)
                 for k, task in enumerate(TASKS):

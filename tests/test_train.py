@@ -184,6 +184,7 @@ def test_region_losses_on_crafted_logits():
     np.testing.assert_allclose(float(out["target_loss"]), np.log(2.0), rtol=1e-5)
     none = train.region_losses(word_logits, bin_logits, target_logits, words, bins, jnp.array([-1]), 0.0)
     assert float(none["target_loss"]) == 0.0  # no example with a target cell: nothing counted
+    assert float(out["target_n"]) == 1.0 and float(none["target_n"]) == 0.0
 
 
 def test_select_region_cells_keeps_the_losses_of_the_full_grid():
@@ -219,6 +220,19 @@ def test_candidate_loss_on_crafted_logits():
     np.testing.assert_allclose(float(out["cand_loss"]), expected, rtol=1e-5)
     np.testing.assert_allclose(float(out["cand_acc"]), 3 / 5)  # row 2: cell 0 and cell 2 wrong
     np.testing.assert_allclose(float(out["cand_exact"]), 1 / 2)  # of the two labelled rows, row 0
+    assert float(out["cand_n"]) == 5.0
+
+
+def test_region_log_row_leaves_out_metrics_a_batch_did_not_measure():
+    m = {"loss": 3.0, "region_word_acc": 0.9, "region_box_loss": 4.0, "region_target_acc": 0.0,
+         "region_target_loss": 0.0, "region_target_n": 0.0, "region_cand_acc": 0.75, "region_cand_loss": 0.3,
+         "region_cand_exact": 0.5, "region_cand_n": 12.0}
+    row = train.region_log_row(m)  # a batch with candidate labels and no pointer targets
+    assert row == {"train/region_word_acc": 0.9, "train/region_box_loss": 4.0, "train/region_cand_acc": 0.75,
+                   "train/region_cand_loss": 0.3, "train/region_cand_exact": 0.5}
+    both = train.region_log_row({**m, "region_target_n": 3.0, "region_cand_n": 0.0})
+    assert set(both) == {"train/region_word_acc", "train/region_box_loss", "train/region_target_acc",
+                         "train/region_target_loss"}
 
 
 def test_region_heads_train_and_leave_inference_unchanged():
