@@ -1,0 +1,94 @@
+"""Gradient norm of each loss term of the train step, per training batch, at a checkpoint.
+
+  python benchmarks/grad_norms.py --checkpoint workdirs/r0_cand --batches 24
+
+The trainer clips the summed gradient to optim.clip_norm before AdamW, so each term's share of an update
+is set by its gradient's norm, not by its loss value. For each of --batches batches of the checkpoint's own
+training mixture (its config's input pipeline, in-process), prints the batch's task and text width and,
+per term, the loss, the norm of its gradient over all parameters and over the encoder only:
+
+  token   the decoder's target-token cross-entropy (train.bin_label_sigma soft bins, no label smoothing)
+  word    region word head      box     region box head (train.region_cells cells)
+  target  the pointer           cand    the candidate head (with model.candidate_head)
+
+Unweighted: multiply by train.region_loss_weight / candidate_loss_weight for the trainer's mix. Terms
+with no labels in a batch (the pointer in a detection batch) show 0. Deterministic forward (no
+dropout). One compile per batch shape, so the first batches of each width are slow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+
+from sinvig_jax import checkpoint as ckpt_lib  # noqa: E402
+from sinvig_jax import input_pipeline as ip  # noqa: E402
+from sinvig_jax import train as tr  # noqa: E402
+from sinvig_jax.models import build_model  # noqa: E402
+from sinvig_jax.tokenizer import Tokenizer  # noqa: E402
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, help="a workdir or step directory")
+    p.add_argument("--batches", type=int, default=24)
+    a = p.parse_args(argv)
+    config, variables, step = ckpt_lib.load_for_inference(a.checkpoint)
+    if not config.model.get("region_heads", False):
+        raise SystemExit("grad_norms.py needs a checkpoint trained with model.region_heads")
+    cand = bool(config.model.get("candidate_head", False))
+    model = build_model(config.model)
+    config.data.num_workers = 0
+    it = ip.make_train_iterator(config, Tokenizer.load(config.tokenizer.path))
+    sigma = float(config.train.get("bin_label_sigma", 0.0))
+    k = int(config.train.get("region_cells", 0))
+    names = ["token", "word", "box", "target"] + (["cand"] if cand else [])
+    keys = ("image", "enc_tokens", "dec_inputs", "dec_targets") + ip.REGION_KEYS
+
+    def terms(params, b):
+        targets = b["dec_targets"]
+        w = (targets > 0).astype(jnp.float32)
+        words, bins, cells = b["region_words"], b["region_bins"], None
+        if 0 < k < words.shape[1]:
+            cells, words, bins, _ = tr.select_region_cells(words, bins, k)
+        out = model.apply({"params": params}, b["image"], b["enc_tokens"], b["dec_inputs"], train=False,
+                          method=model.forward_with_regions, region_cells=cells)
+        tok, _ = tr.cross_entropy(out[0], targets, w, 0.0, sigma)
+        aux = tr.region_losses(*out[1:4], words, bins, b["target_cell"], sigma)
+        t = {"token": tok.sum() / jnp.maximum(w.sum(), 1.0), "word": aux["word_loss"], "box": aux["box_loss"],
+             "target": aux["target_loss"]}
+        if cand:
+            t["cand"] = tr.candidate_loss(out[4], b["region_cands"])["cand_loss"]
+        return t
+
+    @jax.jit
+    def norms(params, b):
+        out = {}
+        for n in names:
+            g = jax.grad(lambda q, n=n: terms(q, b)[n])(params)
+            out[n] = (optax.tree.norm(g), optax.tree.norm(g["encoder"]))
+        return out, terms(params, b)
+
+    print(f"{a.checkpoint} (step {step}): per term, loss / grad norm (all params) / grad norm (encoder)")
+    print("| batch task | encoder width | " + " | ".join(names) + " |")
+    print("|---|---|" + "---|" * len(names))
+    for _ in range(a.batches):
+        local = next(it)
+        b = {key: jnp.asarray(local[key]) for key in keys}
+        g, loss = norms(variables["params"], b)
+        task = ip.TASKS[int(np.bincount(np.asarray(local["task_id"])).argmax())].value
+        cells = " | ".join(f"{float(loss[n]):.2f} / {float(g[n][0]):.2f} / {float(g[n][1]):.2f}" for n in names)
+        print(f"| {task} | {b['enc_tokens'].shape[1]} | {cells} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
