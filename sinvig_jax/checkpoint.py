@@ -56,6 +56,10 @@ class Checkpointer:
         if self.best is not None and metrics and self.best_metric in metrics:
             self.best.save(step, args=args, metrics={k: float(v) for k, v in metrics.items()}, force=True)
 
+    def saved_config(self, step: int) -> dict[str, Any]:
+        """The config saved with checkpoint `step` (as JSON: a nested dict)."""
+        return dict(self.last.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config)
+
     def restore(self, step: int, abstract_state: Any) -> tuple[Any, Any]:
         out = self.last.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore()))

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import json
 import logging
 import os
 import sys
@@ -386,6 +387,24 @@ def evaluate_val(variables, eval_step, grounder, val_batches, tok_batches) -> di
 # --------------------------------------------------------------------------------------------------
 # main
 # --------------------------------------------------------------------------------------------------
+def check_resumable(saved: dict[str, Any], config: ml_collections.ConfigDict, workdir: str, step: int) -> None:
+    """Raises ValueError when the workdir's checkpoint was trained with another model config.
+
+    Resuming restores the parameters into this config's model, so a changed `model` field (a width,
+    a head, the image size) would either fail deep inside the checkpoint library or, for fields that
+    leave the shapes alone, silently continue a different model. Fields present in only one of the
+    two (a config from an older version) are not compared. Other sections (steps, data, optimiser)
+    may change between runs, e.g. a longer schedule."""
+    now = json.loads(config.model.to_json_best_effort())
+    before = saved.get("model", {})
+    diff = {k: (before[k], now[k]) for k in sorted(set(before) & set(now)) if before[k] != now[k]}
+    if diff:
+        fields = ", ".join(f"model.{k}: {a!r} there, {b!r} now" for k, (a, b) in diff.items())
+        raise ValueError(f"workdir {workdir!r} holds a checkpoint (step {step}) of another model ({fields}); "
+                         f"resume it with its own config or start a new --workdir (train.init_from= starts "
+                         f"from its weights where the shapes fit)")
+
+
 def enable_compile_cache(path: str) -> str:
     """Turns on JAX's persistent compilation cache in `path` (train.compile_cache), unless the process
     already has one (JAX_COMPILATION_CACHE_DIR or jax.config): a resumed run, the next self-evolution
@@ -441,6 +460,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                                  best_metric=config.train.best_metric or None)
     start = ckpt.latest_step()
     if start is not None:
+        check_resumable(ckpt.saved_config(start), config, workdir, start)
         abstract_sharded = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
                                         abstract, shardings)
         restored, data_state = ckpt.restore(start, abstract_sharded.as_dict())

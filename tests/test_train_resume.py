@@ -65,6 +65,18 @@ def test_resume_matches_uninterrupted(runs):
     assert_resumed_exactly(runs)
 
 
+def test_resume_with_another_model_config_is_refused(runs):
+    cfg, _, part, _ = runs
+    other = cfg.copy_and_resolve_references()
+    other.model.ffn_dim = cfg.model.ffn_dim * 2
+    other.model.dropout = 0.25
+    before = sorted(os.listdir(os.path.join(part, "checkpoints")))
+    with pytest.raises(ValueError, match=r"another model \(model.dropout: 0.0 there, 0.25 now, model.ffn_dim: "
+                                         rf"{cfg.model.ffn_dim} there, {2 * cfg.model.ffn_dim} now\)"):
+        train.train(other, part)
+    assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == before  # nothing written or removed
+
+
 def test_resume_matches_uninterrupted_with_length_buckets_and_region_heads(tiny_world, tmp_path_factory):
     cfg = tiny_train_config(tiny_world, total_steps=8, log_every=1, ckpt_every=4, eval_every=0)
     # windows of 3 batches: the step-4 checkpoint is one batch into the second window
