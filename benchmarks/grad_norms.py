@@ -7,13 +7,14 @@ is set by its gradient's norm, not by its loss value. For each of --batches batc
 training mixture (its config's input pipeline, in-process), prints the batch's task and text width and,
 per term, the loss, the norm of its gradient over all parameters and over the encoder only:
 
-  token   the decoder's target-token cross-entropy (train.bin_label_sigma soft bins, no label smoothing)
+  token   the decoder's target-token cross-entropy (the config's label smoothing and soft bins)
   word    region word head      box     region box head (train.region_cells cells)
   target  the pointer           cand    the candidate head (with model.candidate_head)
 
 Unweighted: multiply by train.region_loss_weight / candidate_loss_weight for the trainer's mix. Terms
-with no labels in a batch (the pointer in a detection batch) show 0. Deterministic forward (no
-dropout). One compile per batch shape, so the first batches of each width are slow.
+with no labels in a batch (the pointer in a detection batch) show 0. The terms are the trainer's
+(`train.loss_terms`) on a deterministic forward (no dropout). One compile per batch shape, so the
+first batch of each width is slow.
 """
 
 from __future__ import annotations
@@ -48,34 +49,26 @@ def main(argv=None) -> int:
     model = build_model(config.model)
     config.data.num_workers = 0
     it = ip.make_train_iterator(config, Tokenizer.load(config.tokenizer.path))
-    sigma = float(config.train.get("bin_label_sigma", 0.0))
-    k = int(config.train.get("region_cells", 0))
+    region_cells = int(config.train.get("region_cells", 0))
     names = ["token", "word", "box", "target"] + (["cand"] if cand else [])
     keys = ("image", "enc_tokens", "dec_inputs", "dec_targets") + ip.REGION_KEYS
 
-    def terms(params, b):
-        targets = b["dec_targets"]
-        w = (targets > 0).astype(jnp.float32)
-        words, bins, cells = b["region_words"], b["region_bins"], None
-        if 0 < k < words.shape[1]:
-            cells, words, bins, _ = tr.select_region_cells(words, bins, k)
+    def term_vector(params, b):  # the trainer's loss terms (train.loss_terms), unweighted, as one vector
+        cells, words, bins, _ = tr.region_cell_targets(b, region_cells)
         out = model.apply({"params": params}, b["image"], b["enc_tokens"], b["dec_inputs"], train=False,
                           method=model.forward_with_regions, region_cells=cells)
-        tok, _ = tr.cross_entropy(out[0], targets, w, 0.0, sigma)
-        aux = tr.region_losses(*out[1:4], words, bins, b["target_cell"], sigma)
-        t = {"token": tok.sum() / jnp.maximum(w.sum(), 1.0), "word": aux["word_loss"], "box": aux["box_loss"],
-             "target": aux["target_loss"]}
-        if cand:
-            t["cand"] = tr.candidate_loss(out[4], b["region_cands"])["cand_loss"]
-        return t
+        terms, *_ = tr.loss_terms(out, b, words, bins, label_smoothing=float(config.train.label_smoothing),
+                                  bin_sigma=float(config.train.get("bin_label_sigma", 0.0)), regions=True,
+                                  cand_head=cand)
+        v = jnp.stack([terms[n] for n in names])
+        return v, v
 
     @jax.jit
-    def norms(params, b):
-        out = {}
-        for n in names:
-            g = jax.grad(lambda q, n=n: terms(q, b)[n])(params)
-            out[n] = (optax.tree.norm(g), optax.tree.norm(g["encoder"]))
-        return out, terms(params, b)
+    def norms(params, b):  # one forward pass, one backward per term
+        jac, loss = jax.jacrev(term_vector, has_aux=True)(params, b)  # leaves [len(names), ...]
+        per_term = [jax.tree.map(lambda x, i=i: x[i], jac) for i in range(len(names))]
+        return (jnp.stack([optax.tree.norm(g) for g in per_term]),
+                jnp.stack([optax.tree.norm(g["encoder"]) for g in per_term]), loss)
 
     print(f"{a.checkpoint} (step {step}): per term, loss / grad norm (all params) / grad norm (encoder)")
     print("| batch task | encoder width | " + " | ".join(names) + " |")
@@ -83,9 +76,9 @@ def main(argv=None) -> int:
     for _ in range(a.batches):
         local = next(it)
         b = {key: jnp.asarray(local[key]) for key in keys}
-        g, loss = norms(variables["params"], b)
+        g_all, g_enc, loss = jax.device_get(norms(variables["params"], b))
         task = ip.TASKS[int(np.bincount(np.asarray(local["task_id"])).argmax())].value
-        cells = " | ".join(f"{float(loss[n]):.2f} / {float(g[n][0]):.2f} / {float(g[n][1]):.2f}" for n in names)
+        cells = " | ".join(f"{loss[i]:.2f} / {g_all[i]:.2f} / {g_enc[i]:.2f}" for i in range(len(names)))
         print(f"| {task} | {b['enc_tokens'].shape[1]} | {cells} |", flush=True)
     return 0
 

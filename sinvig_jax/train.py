@@ -200,33 +200,54 @@ def candidate_loss(cand_logits: jax.Array, cands: jax.Array) -> dict[str, jax.Ar
     return {"cand_loss": bce.sum() / den, "cand_acc": right.sum() / den, "cand_exact": exact, "cand_n": mask.sum()}
 
 
-# Region metrics that only batches with labels of their kind measure: (metric prefix, count key).
-_LABELLED_REGION_METRICS = (("target_", "target_n"), ("cand_", "cand_n"))
-
-
 def region_log_row(metrics: dict[str, Any]) -> dict[str, Any]:
     """The step's region metrics (the `region_*` keys of the train step's metrics, host values) as
     `train/...` log fields. A batch without pointer targets (detection, caption) or without
     candidate labels has no pointer or candidate metrics: they are left out of the row rather than
     logged as 0, so a curve's mean over logged steps is over the batches that measured them, as the
-    per-task losses are. The counts themselves are not logged."""
-    counts = {key: metrics.get(f"region_{key}") for _, key in _LABELLED_REGION_METRICS}
-    row = {}
-    for k, v in metrics.items():
-        name = k[len("region_"):]
-        if not k.startswith("region_") or name in counts:
-            continue
-        if any(name.startswith(prefix) and counts[key] is not None and counts[key] == 0
-               for prefix, key in _LABELLED_REGION_METRICS):
-            continue
-        row[f"train/{k}"] = v
-    return row
+    per-task losses are. The counts (`region_target_n`, `region_cand_n`) themselves are not logged."""
+    unmeasured = tuple(f"region_{kind}_" for kind in ("target", "cand") if metrics.get(f"region_{kind}_n") == 0)
+    return {f"train/{k}": v for k, v in metrics.items()
+            if k.startswith("region_") and not k.endswith("_n") and not (unmeasured and k.startswith(unmeasured))}
 
 
 def task_sums(values: jax.Array, weights: jax.Array, task_id: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Per-task sums of token values and of token weights: float32 [len(TASKS)] each."""
     onehot = jax.nn.one_hot(task_id, len(TASKS), dtype=jnp.float32)  # [B, K]
     return values.sum(-1) @ onehot, weights.sum(-1) @ onehot
+
+
+def region_cell_targets(batch: dict[str, jax.Array], region_cells: int
+                        ) -> tuple[jax.Array | None, jax.Array, jax.Array, jax.Array | None]:
+    """The word and box heads' cells and targets for a batch: (cells int32 [B, K] or None for the whole
+    grid, region words, region bins, the fraction of occupied cells left out or None), by
+    `select_region_cells` when 0 < train.region_cells < the grid's cells."""
+    words, bins = batch["region_words"], batch["region_bins"]
+    if 0 < region_cells < words.shape[1]:
+        return select_region_cells(words, bins, region_cells)
+    return None, words, bins, None
+
+
+def loss_terms(outputs: Any, batch: dict[str, jax.Array], region_words: jax.Array | None,
+               region_bins: jax.Array | None, *, label_smoothing: float, bin_sigma: float, regions: bool,
+               cand_head: bool) -> tuple[dict[str, jax.Array], jax.Array, jax.Array, dict[str, jax.Array]]:
+    """The train step's loss terms from the model's outputs (the logits, or with `regions` the tuple of
+    `forward_with_regions`): ({'token'[, 'word', 'box', 'target'[, 'cand']]} unweighted means,
+    per-token loss [B,T], per-token correctness [B,T], the region heads' metrics).
+    `region_words` / `region_bins` are the targets of the cells the heads scored (`region_cell_targets`)."""
+    targets = batch["dec_targets"]
+    weights = (targets > 0).astype(jnp.float32)
+    logits = outputs[0] if regions else outputs
+    tok_loss, correct = cross_entropy(logits, targets, weights, label_smoothing, bin_sigma)
+    terms = {"token": tok_loss.sum() / jnp.maximum(weights.sum(), 1.0)}
+    aux: dict[str, jax.Array] = {}
+    if regions:  # dense grounding heads (EncoderDecoder.region_logits)
+        aux = region_losses(*outputs[1:4], region_words, region_bins, batch["target_cell"], bin_sigma)
+        terms.update(word=aux["word_loss"], box=aux["box_loss"], target=aux["target_loss"])
+        if cand_head:
+            aux.update(candidate_loss(outputs[4], batch["region_cands"]))
+            terms["cand"] = aux["cand_loss"]
+    return terms, tok_loss, correct, aux
 
 
 def make_train_step(model, tx: optax.GradientTransformation, schedule, config: ml_collections.ConfigDict):
@@ -243,13 +264,9 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
 
     def train_step(state: TrainState, batch: dict[str, jax.Array]) -> tuple[TrainState, dict[str, jax.Array]]:
         rng = jax.random.fold_in(jax.random.key(seed + 1), state.step)
-        targets = batch["dec_targets"]
-        weights = (targets > 0).astype(jnp.float32)
-
-        region_words, region_bins, cells = batch.get("region_words"), batch.get("region_bins"), None
-        if regions and 0 < region_cells < region_words.shape[1]:
-            cells, region_words, region_bins, dropped = select_region_cells(region_words, region_bins,
-                                                                            region_cells)
+        weights = (batch["dec_targets"] > 0).astype(jnp.float32)
+        cells, region_words, region_bins, dropped = (region_cell_targets(batch, region_cells) if regions
+                                                     else (None, None, None, None))
 
         def loss_fn(params):
             variables = {"params": params}
@@ -261,18 +278,16 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
                               rngs={"dropout": rng}, mutable=mutable,
                               **({"method": model.forward_with_regions, "region_cells": cells} if regions else {}))
             outputs, new_vars = out if mutable else (out, {})
-            logits = outputs[0] if regions else outputs
-            tok_loss, correct = cross_entropy(logits, targets, weights, label_smoothing, bin_sigma)
-            loss = tok_loss.sum() / jnp.maximum(weights.sum(), 1.0)
-            aux = {}
-            if regions:  # dense grounding heads (EncoderDecoder.region_logits), added to the token loss
-                aux = region_losses(*outputs[1:4], region_words, region_bins, batch["target_cell"], bin_sigma)
-                if cells is not None:
+            terms, tok_loss, correct, aux = loss_terms(
+                outputs, batch, region_words, region_bins, label_smoothing=label_smoothing, bin_sigma=bin_sigma,
+                regions=regions, cand_head=cand_head)
+            loss = terms["token"]
+            if regions:  # the region heads' losses, added to the token loss
+                if dropped is not None:
                     aux["cells_dropped"] = dropped
-                loss = loss + region_weight * (aux["word_loss"] + aux["box_loss"] + aux["target_loss"])
+                loss = loss + region_weight * (terms["word"] + terms["box"] + terms["target"])
                 if cand_head:
-                    aux.update(candidate_loss(outputs[4], batch["region_cands"]))
-                    loss = loss + cand_weight * aux["cand_loss"]
+                    loss = loss + cand_weight * terms["cand"]
             return loss, (tok_loss, correct, new_vars.get("batch_stats", state.batch_stats), aux)
 
         (loss, (tok_loss, correct, new_stats, aux)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
