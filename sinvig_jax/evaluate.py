@@ -300,7 +300,8 @@ def clue_table(mt_vg: dict[str, Any], no_dialogue: dict[str, Any] | None) -> lis
     other = (no_dialogue or {}).get("by_clue") or {}
     lines = ["## MT-VG by what the Guesser needed (tabletop metadata)", "",
              "`initial_candidates`: objects the request fits (1: the request alone decides); `deciding_clue`: "
-             "the topic of the first turn that leaves one candidate.", "",
+             "the topic of the first turn that leaves one candidate; `held_out`: the record's held-out parts "
+             "(the formal style, a held-out colour-category pair as the target; none in train).", "",
              "| split | group | n | MT-VG SR | request-only SR | on the target, of boxes on an object |",
              "|:---|:---|---:|:---:|:---:|:---:|"]
     for split, groups in mt_vg["by_clue"].items():

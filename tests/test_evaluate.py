@@ -287,13 +287,13 @@ def test_summarize_boxes_splits_finding_objects_from_choosing_the_target(world):
     assert s["chance_given_object"] == pytest.approx(np.mean([1 / len(r.boxes) for r in recs]))
 
 
-def test_clue_breakdown_groups_by_candidates_mode_and_deciding_turn(world):
+def test_clue_breakdown_groups_by_candidates_mode_deciding_turn_and_held_out_parts(world):
     data = ecommon.EvalData.load(world["data"], "test")
     metas = [r.meta for r in data.records]
     hit = np.asarray([i % 2 == 0 for i in range(len(data))])
     on_object = hit | np.asarray([i % 3 == 0 for i in range(len(data))])
     b = grounding.clue_breakdown(hit, on_object, data)
-    assert set(b) == {"initial_candidates", "request_mode", "deciding_clue"}
+    assert set(b) == {"initial_candidates", "request_mode", "deciding_clue", "held_out"}
     for split, groups in b.items():
         assert sum(g["n"] for g in groups.values()) == len(data), split
     # 'request' is exactly the records whose request fits one object, and its rate is theirs.
@@ -306,6 +306,11 @@ def test_clue_breakdown_groups_by_candidates_mode_and_deciding_turn(world):
     m = {"candidates0": [1, 2, 3], "dialogue": [{"topic": "colour", "n_after": 2}, {"topic": "order", "n_after": 1}]}
     assert grounding.deciding_clue(m) == "order"
     assert grounding.deciding_clue({**m, "dialogue": m["dialogue"][:1]}) == "unresolved"
+    # held-out parts: the formal style and a held-out (colour, category) target, alone or together
+    formal = np.asarray([bool(m["heldout_style"]) for m in metas])
+    assert sum(g["n"] for k, g in b["held_out"].items() if "style" in k) == formal.sum()
+    assert [grounding.held_out({"heldout_style": s, "heldout_combo": c}) for s, c in
+            ((False, False), (True, False), (False, True), (True, True))] == ["none", "style", "combo", "style+combo"]
     # records without tabletop metadata get no breakdown
     plain = ecommon.EvalData([dataclasses.replace(data.records[0], meta={})], split="test")
     assert grounding.clue_breakdown(hit[:1], on_object[:1], plain) is None

@@ -69,18 +69,28 @@ def deciding_clue(meta: dict[str, Any]) -> str:
     return "unresolved"
 
 
+def held_out(meta: dict[str, Any]) -> str:
+    """Which of the world's held-out parts a tabletop record uses (docs/TABLETOP.md): 'none', 'style'
+    (the formal style, whose words train never has), 'combo' (the target is a held-out (colour,
+    category) pair) or 'style+combo'."""
+    parts = [name for name, key in (("style", "heldout_style"), ("combo", "heldout_combo")) if meta.get(key)]
+    return "+".join(parts) or "none"
+
+
 def clue_breakdown(hit: np.ndarray, on_object: np.ndarray, data: EvalData) -> dict[str, Any] | None:
     """Success split by the tabletop metadata (None for other records): by the number of objects
     the initial request fits (`candidates0`: 1 = the request alone decides), by the request's mode
-    (attribute description, gesture, ordinal selector, affordance) and by `deciding_clue`. Each
-    group: n, success rate, and the share of boxes on some object that are on the target."""
+    (attribute description, gesture, ordinal selector, affordance), by `deciding_clue` and by
+    `held_out`. Each group: n, success rate, and the share of boxes on some object that are on the
+    target."""
     metas = [r.meta for r in data.records]
     if not metas or not all(isinstance(m, dict) and m.get("world") == "tabletop" and "candidates0" in m
                             and "dialogue" in m for m in metas):
         return None
     keys = {"initial_candidates": [str(n) if n < 4 else "4+" for n in (len(m["candidates0"]) for m in metas)],
             "request_mode": [str(m.get("mode", "?")) for m in metas],
-            "deciding_clue": [deciding_clue(m) for m in metas]}
+            "deciding_clue": [deciding_clue(m) for m in metas],
+            "held_out": [held_out(m) for m in metas]}
     out: dict[str, Any] = {}
     for name, labels in keys.items():
         labels = np.asarray(labels)
