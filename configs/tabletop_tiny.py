@@ -85,7 +85,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.train.log_every = 25
     c.train.eval_every = 550
     # the whole val split (300 dialogues; the last batch padded): 128 dialogues were +-4 points and
-    # read 8 points off the whole split for one seed (BENCHMARKS.md); +~5 s per eval
+    # read 8 points off the whole split for one seed (BENCHMARKS.md); 5-10 s per eval
     c.train.eval_batches = 10
     c.train.ckpt_every = 550
     # ~9 batch shapes at ~25 s of compiling each: a resumed run, R1 / R2 and sweep arms reuse them
