@@ -262,6 +262,10 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
     if region_cells < 0:
         raise ValueError(f"train.region_cells must be >= 0 (0 = every grid cell), got {region_cells}")
 
+    # the loss: the token loss plus the weighted region heads' terms (`loss_terms`)
+    term_weights = {"token": 1.0, "word": region_weight, "box": region_weight, "target": region_weight,
+                    "cand": cand_weight}
+
     def train_step(state: TrainState, batch: dict[str, jax.Array]) -> tuple[TrainState, dict[str, jax.Array]]:
         rng = jax.random.fold_in(jax.random.key(seed + 1), state.step)
         weights = (batch["dec_targets"] > 0).astype(jnp.float32)
@@ -281,13 +285,7 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
             terms, tok_loss, correct, aux = loss_terms(
                 outputs, batch, region_words, region_bins, label_smoothing=label_smoothing, bin_sigma=bin_sigma,
                 regions=regions, cand_head=cand_head)
-            loss = terms["token"]
-            if regions:  # the region heads' losses, added to the token loss
-                if dropped is not None:
-                    aux["cells_dropped"] = dropped
-                loss = loss + region_weight * (terms["word"] + terms["box"] + terms["target"])
-                if cand_head:
-                    loss = loss + cand_weight * terms["cand"]
+            loss = sum(term_weights[k] * v for k, v in terms.items())
             return loss, (tok_loss, correct, new_vars.get("batch_stats", state.batch_stats), aux)
 
         (loss, (tok_loss, correct, new_stats, aux)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
@@ -308,7 +306,8 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
         metrics = {"loss": loss, "accuracy": correct.sum() / jnp.maximum(weights.sum(), 1.0),
                    "grad_norm": grad_norm, "lr": schedule(state.step),
                    "task_loss": loss_k, "task_correct": corr_k, "task_tokens": w_k,
-                   **{f"region_{k}": v for k, v in aux.items()}}
+                   **{f"region_{k}": v for k, v in aux.items()},
+                   **({"region_cells_dropped": dropped} if dropped is not None else {})}
         return new_state, metrics
 
     return train_step
