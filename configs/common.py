@@ -32,6 +32,8 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.length_buckets = ()  # encoder text sizes; the model maximum is always added
     c.data.dec_length_buckets = ()  # decoder sizes; likewise
     c.data.bucket_window = 0
+    # (enc, dec) pairs of those sizes allowed as batch shapes (plus the maximal one); () = every pair
+    c.data.batch_shapes = ()
 
     c.optim = ml_collections.ConfigDict()
     c.optim.name = "adamw"

@@ -258,6 +258,10 @@ def render_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
                      f"{v['n_with_turns']} with >= 1 turn: {_pct(v['success_rate_with_turns'])}; boxes on some "
                      f"object (IoU > 0.5) {_pct(v['object_hit_rate'])}, of which on the target "
                      f"{_pct(v['target_given_object'])} (1 / objects: {_pct(v['chance_given_object'])}).")
+        wo = v.get("wrong_object")
+        if wo and wo["n"]:
+            notes.append(f"  - on another object than the target ({wo['n']}): one the request fits "
+                         f"{_pct(wo['request_candidate'])}, of the target's category {_pct(wo['same_category'])}.")
     for name in ("ivg", "ivg_user", "hri"):
         if name in sec:
             s = sec[name]
@@ -275,7 +279,8 @@ def render_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
     base = sec.get("baselines")
     if base or "mt_vg" in sec:
         lines += ["## Grounding baselines (same code as MT-VG)", "",
-                  "| Guesser | SR | SR (dialogues with >= 1 turn) | mean IoU | note |", "|:---|:---:|:---:|:---:|:---|"]
+                  "| Guesser | SR | SR (dialogues with >= 1 turn) | mean IoU | on an object | on another object: one "
+                  "the request fits | note |", "|:---|:---:|:---:|:---:|:---:|:---:|:---|"]
         entries = ([("full ground-truth dialogue (MT-VG)", sec["mt_vg"], "")] if "mt_vg" in sec else [])
         for key, val in (base or {}).items():
             note = val.get("description", "")
@@ -283,8 +288,10 @@ def render_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
                 note += f"; expected SR over the draw {_pct(val['expected_success_rate'])}"
             entries.append((key, val, note))
         for title, v, note in entries:
+            wo = v.get("wrong_object") or {}
             lines.append(f"| {title} | {_pct(v['success_rate'])} | {_pct(v['success_rate_with_turns'])} | "
-                         f"{v['mean_iou']:.3f} | {note} |")
+                         f"{v['mean_iou']:.3f} | {_pct(v.get('object_hit_rate'))} | "
+                         f"{_pct(wo.get('request_candidate'))} | {note} |")
         lines.append("")
     if sec.get("mt_vg", {}).get("by_clue"):
         lines += clue_table(sec["mt_vg"], (base or {}).get("no_dialogue"))

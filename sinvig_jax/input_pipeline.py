@@ -67,7 +67,11 @@ and the window number), and cuts each batch's enc_tokens to the smallest encoder
 prompt and dec_inputs / dec_targets / dec_mask to the smallest decoder size >= its longest target. The
 tasks are mixed in every batch, so padding to each batch's longest row alone would save little; sorting
 a window groups short prompts and targets together. The examples are those of the unbucketed stream,
-W batches at a time in another order, none cut. Needs process_count == 1 for now.
+W batches at a time in another order, none cut. Needs process_count == 1 for now. Every (encoder,
+decoder) pair of sizes is a batch shape, so one compile of the train step; `data.batch_shapes`
+(optional, pairs of those sizes) keeps only the listed pairs and the maximal one, each batch taking the
+smallest listed pair that holds its two buckets (least enc + dec, then least enc): rare pairs then pad
+into a common one instead of costing a compile each.
 
 Invalid records (undecodable bytes or image, image size mismatch, box outside the image, empty
 request or turn) and unlabeled ones are skipped, logged with the record's name and counted;
@@ -680,17 +684,26 @@ class _BucketedBatchIterDataset(grain.IterDataset):
     """
 
     def __init__(self, parent: grain.IterDataset, batch_size: int, window: int, enc_sizes: tuple[int, ...],
-                 dec_sizes: tuple[int, ...], seed: int, counter: _Counter):
+                 dec_sizes: tuple[int, ...], seed: int, counter: _Counter,
+                 shapes: tuple[tuple[int, int], ...] | None = None):
         super().__init__(parent)
         self.batch_size, self.window = int(batch_size), int(window)
         self.enc_sizes, self.dec_sizes, self.seed, self.counter = enc_sizes, dec_sizes, int(seed), counter
+        self.shapes = shapes  # allowed (enc, dec) widths (`batch_shapes`); None: every pair of sizes
+
+    def widths(self, enc_len: int, dec_len: int) -> tuple[int, int]:
+        """The (encoder, decoder) widths of a batch whose longest rows are enc_len / dec_len."""
+        enc_w, dec_w = prompts.bucket(enc_len, self.enc_sizes), prompts.bucket(dec_len, self.dec_sizes)
+        if self.shapes is None:
+            return enc_w, dec_w
+        return min((s for s in self.shapes if s[0] >= enc_w and s[1] >= dec_w), key=lambda s: (s[0] + s[1], s[0]))
 
     def __iter__(self) -> _BucketedBatchIterator:
         return _BucketedBatchIterator(self._parent.__iter__(), self)
 
     def __str__(self) -> str:
         return (f"BucketedBatchIterDataset(batch_size={self.batch_size}, window={self.window}, "
-                f"enc={self.enc_sizes}, dec={self.dec_sizes})")
+                f"enc={self.enc_sizes}, dec={self.dec_sizes}, shapes={self.shapes})")
 
 
 class _BucketedBatchIterator(grain.DatasetIterator):
@@ -728,8 +741,7 @@ class _BucketedBatchIterator(grain.DatasetIterator):
         batches = []
         for b in range(n):
             rows = order[b * spec.batch_size:(b + 1) * spec.batch_size]
-            enc_w = prompts.bucket(int(enc_len[rows].max()), spec.enc_sizes)
-            dec_w = prompts.bucket(int(dec_len[rows].max()), spec.dec_sizes)
+            enc_w, dec_w = spec.widths(int(enc_len[rows].max()), int(dec_len[rows].max()))
             batch = {k: v[rows] for k, v in cols.items()}  # fancy indexing: fresh contiguous arrays
             batch["enc_tokens"] = np.ascontiguousarray(batch["enc_tokens"][:, :enc_w])
             for k in _DEC_KEYS:
@@ -821,6 +833,25 @@ def length_buckets(config) -> tuple[int, tuple[int, ...], tuple[int, ...]] | Non
             _bucket_sizes(dec, max_dec, "data.dec_length_buckets"))
 
 
+def batch_shapes(config) -> tuple[tuple[int, int], ...] | None:
+    """The allowed (encoder, decoder) batch widths of `config.data.batch_shapes`, sorted, with the
+    maximal pair added; None when the list is empty (every pair of the bucket sizes) or bucketing is
+    off. Each pair must be two of the bucket sizes (`length_buckets`)."""
+    buckets = length_buckets(config)
+    listed = tuple(config.data.get("batch_shapes", ()) or ())
+    if buckets is None or not listed:
+        return None
+    _, enc_sizes, dec_sizes = buckets
+    out = set()
+    for pair in listed:
+        pair = tuple(pair)
+        if len(pair) != 2 or pair[0] not in enc_sizes or pair[1] not in dec_sizes:
+            raise ValueError(f"data.batch_shapes: {pair!r} is not an (encoder, decoder) pair of the bucket sizes "
+                             f"{enc_sizes} x {dec_sizes}")
+        out.add((int(pair[0]), int(pair[1])))
+    return tuple(sorted(out | {(enc_sizes[-1], dec_sizes[-1])}))
+
+
 def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int | None = None,
                         process_count: int | None = None) -> TrainIterator:
     """Infinite iterator of this process's training batches (leading dim batch_size // process_count).
@@ -865,7 +896,7 @@ def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int |
                              f"bucket its own shard, so batch shapes would differ across the {process_count} "
                              "processes); set data.bucket_window=0")
         window, enc_sizes, dec_sizes = buckets
-        it = _BucketedBatchIterDataset(it, batch, window, enc_sizes, dec_sizes, seed, counter)
+        it = _BucketedBatchIterDataset(it, batch, window, enc_sizes, dec_sizes, seed, counter, batch_shapes(config))
     workers = int(config.data.num_workers)
     if workers > 0:
         # Bucketing reads a whole window before its first batch (each worker buckets its own slice):

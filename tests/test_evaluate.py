@@ -124,6 +124,9 @@ def test_end_to_end_writes_json_and_markdown_with_all_sections(world, tmp_path):
     for header in ("| MT-VQG |", "MT-VQA", "MT-VG", "IVG", "**R@1**", "**MeanRank**", "scripted user"):
         assert header in md
     assert "| n/a |" in md  # SPICE, and the baselines' empty text columns
+    rc = res["sections"]["baselines"]["random_candidate"]  # picks among the request's candidates only
+    assert rc["wrong_object"]["n"] > 0 and rc["wrong_object"]["request_candidate"] == 1.0
+    assert next(line for line in md.splitlines() if line.startswith("| random_candidate |")).split(" | ")[5] == "100.0"
     model_row = next(line for line in md.splitlines() if line.startswith("| ckA |"))
     assert model_row.count("n/a") == 4  # SPICE (unavailable offline) and METEOR (not asked), VQG and VQA
     _check_mt_vg_equals_a_direct_computation(world, res)
@@ -285,6 +288,19 @@ def test_summarize_boxes_splits_finding_objects_from_choosing_the_target(world):
     assert s["object_hit_rate"] == pytest.approx(2 / 3)  # the third box is on nothing
     assert s["target_given_object"] == pytest.approx(1 / 2)  # one of the two on an object is the target
     assert s["chance_given_object"] == pytest.approx(np.mean([1 / len(r.boxes) for r in recs]))
+    assert grounding.hit_objects(pred, data).tolist() == [recs[0].target, other[1], -1]
+    # the one wrong object: is the request's candidate and of the target's category, or not
+    m1 = recs[1].meta
+    assert s["wrong_object"] == {"n": 1, "request_candidate": float(other[1] in m1["candidates0"]),
+                                 "same_category": float(recs[1].labels[other[1]] == recs[1].labels[recs[1].target])}
+    # every wrong pick of a Guesser that picks among the request's candidates is one of them
+    data = ecommon.EvalData.load(world["data"], "test")
+    pick = [next((c for c in r.meta["candidates0"] if c != r.target), r.target) for r in data.records]
+    wo = grounding.wrong_objects(np.stack([r.boxes[c] for r, c in zip(data.records, pick, strict=True)]), data)
+    assert wo["n"] == sum(c != r.target for r, c in zip(data.records, pick, strict=True)) > 0
+    assert wo["request_candidate"] == 1.0
+    plain = ecommon.EvalData([dataclasses.replace(recs[0], meta={})], split="test")
+    assert grounding.wrong_objects(pred[:1], plain) is None
 
 
 def test_clue_breakdown_groups_by_candidates_mode_deciding_turn_and_held_out_parts(world):

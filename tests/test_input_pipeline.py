@@ -408,6 +408,31 @@ def test_length_buckets_cut_each_batch_to_its_bucket_and_keep_every_example(toke
         _equal(x, y)
 
 
+def test_batch_shapes_pad_rare_pairs_into_the_listed_ones(tokenizer, tmp_path):
+    cfg = _bucketed(tmp_path)
+    free = _take(ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1), 12)
+    cfg.data.batch_shapes = ((32, 8), (64, 32))
+    allowed = ip.batch_shapes(cfg)
+    assert allowed == ((32, 8), (64, 32), (L, T))  # the maximal pair is always there
+    got = _take(ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1), 12)
+    enc_sizes, dec_sizes = (*ENC_SIZES, L), (*DEC_SIZES, T)
+    for b, f in zip(got, free, strict=True):
+        enc_w, dec_w = b["enc_tokens"].shape[1], b["dec_inputs"].shape[1]
+        need = (f["enc_tokens"].shape[1], f["dec_inputs"].shape[1])  # the batch's own buckets
+        assert need[0] in enc_sizes and need[1] in dec_sizes
+        fits = [s for s in allowed if s[0] >= need[0] and s[1] >= need[1]]
+        assert (enc_w, dec_w) == min(fits, key=lambda s: (s[0] + s[1], s[0])), (need, enc_w, dec_w)
+        assert b["dec_targets"].shape[1] == b["dec_mask"].shape[1] == dec_w
+        assert _examples([b]) == _examples([f])  # the same rows, only padded wider
+    shapes = {(b["enc_tokens"].shape[1], b["dec_inputs"].shape[1]) for b in got}
+    assert shapes <= set(allowed)
+    assert len({(b["enc_tokens"].shape[1], b["dec_inputs"].shape[1]) for b in free}) > len(shapes)
+    for bad in [((40, 8),), ((32, 16),), ((32,),)]:
+        cfg.data.batch_shapes = bad
+        with pytest.raises(ValueError, match="data.batch_shapes: .* not an .encoder, decoder. pair"):
+            ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+
+
 @pytest.mark.parametrize("workers", [0, 1])
 def test_length_buckets_resume_mid_window_exactly(tokenizer, tmp_path, workers):
     cfg = _bucketed(tmp_path, workers=workers)

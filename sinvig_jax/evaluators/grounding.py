@@ -30,8 +30,34 @@ from sinvig_jax.prompts import Task
 
 def object_hits(pred: np.ndarray, data: EvalData) -> np.ndarray:
     """[N] bool: the box has IoU > 0.5 with SOME annotated object of its scene (`Record.boxes`)."""
-    return np.asarray([bool((metrics.box_iou(p, np.asarray(r.boxes)) > 0.5).any())
-                       for p, r in zip(np.asarray(pred, np.float32), data.records, strict=True)])
+    return hit_objects(pred, data) >= 0
+
+
+def hit_objects(pred: np.ndarray, data: EvalData) -> np.ndarray:
+    """[N] int: the index (in `Record.boxes`) of the object the box is on (its largest IoU, when
+    > 0.5), -1 where it is on none."""
+    out = []
+    for p, r in zip(np.asarray(pred, np.float32), data.records, strict=True):
+        iou = metrics.box_iou(p, np.asarray(r.boxes))
+        out.append(int(iou.argmax()) if len(iou) and iou.max() > 0.5 else -1)
+    return np.asarray(out, np.int64)
+
+
+def wrong_objects(pred: np.ndarray, data: EvalData) -> dict[str, Any] | None:
+    """What the Guesser picked where its box is on an object other than the target (tabletop records;
+    None for others): the share of those objects that the initial request fits (`candidates0`: the
+    request read right, the dialogue not used) and the share of the target's category (`labels`).
+    A Guesser that reads the request but not the answers has request_candidate 1.0."""
+    metas = [r.meta for r in data.records]
+    if not metas or not all(isinstance(m, dict) and "candidates0" in m for m in metas):
+        return None
+    obj = hit_objects(pred, data)
+    wrong = [(r, int(o)) for r, o in zip(data.records, obj, strict=True) if o >= 0 and o != r.target]
+    if not wrong:
+        return {"n": 0, "request_candidate": None, "same_category": None}
+    return {"n": len(wrong),
+            "request_candidate": float(np.mean([o in r.meta["candidates0"] for r, o in wrong])),
+            "same_category": float(np.mean([r.labels[o] == r.labels[r.target] for r, o in wrong]))}
 
 
 def summarize_boxes(pred: np.ndarray, data: EvalData) -> dict[str, Any]:
@@ -40,7 +66,8 @@ def summarize_boxes(pred: np.ndarray, data: EvalData) -> dict[str, Any]:
     Also splits the errors into finding objects and choosing among them: `object_hit_rate`, the
     fraction of boxes on some annotated object (IoU > 0.5), and `target_given_object`, the fraction
     of those that are on the target; a Guesser that finds objects but ignores the words scores the
-    scene's 1 / objects there (`chance_given_object`, the mean of 1 / len(boxes))."""
+    scene's 1 / objects there (`chance_given_object`, the mean of 1 / len(boxes)). On tabletop
+    records `wrong_object` says which other objects it picked (`wrong_objects`)."""
     iou = metrics.box_iou(pred, data.target_boxes())
     hit = iou > 0.5
     on_object = object_hits(pred, data)
@@ -54,6 +81,7 @@ def summarize_boxes(pred: np.ndarray, data: EvalData) -> dict[str, Any]:
             "target_given_object": float(hit[on_object].mean()) if on_object.any() else None,
             "chance_given_object": float(np.mean([1.0 / len(r.boxes) for r in data.records])) if n else None,
             "by_clue": clue_breakdown(hit, on_object, data),
+            "wrong_object": wrong_objects(pred, data),
             "_iou": iou}
 
 
