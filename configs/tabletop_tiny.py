@@ -65,11 +65,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.data.tasks.guesser = 2.0  # grounding is the slowest skill to learn from scratch
     c.data.tasks.detection = 1.0  # every object's box: dense grounding supervision (OFA pre-training task)
     # Encoder prompts average 28 of 96 tokens and targets 13 of 32: length-bucketed batches (windows
-    # of 16 batches sorted by length) skip most of the padding in ~9 batch shapes (one compile each,
-    # 173 s in all), 100-124 examples/s instead of 56-72; --config.data.bucket_window=0 turns it off.
+    # of 16 batches sorted by length) skip most of the padding, 100-124 examples/s instead of 56-72
+    # (one compile per batch shape); --config.data.bucket_window=0 turns it off.
     c.data.length_buckets = (16, 32, 48, 64)
     c.data.dec_length_buckets = (8,)
     c.data.bucket_window = 16
+    # Of those 9 pairs, (32, 32) and (48, 32) come up in 1 of 600 batches and (96, 8) in 2%: they pad
+    # into (64, 32) and (96, 32), 6 shapes to compile instead of 9, +1% mean text width (BENCHMARKS.md).
+    c.data.batch_shapes = ((16, 32), (32, 8), (48, 8), (64, 8), (64, 32))
 
     # Plain pre-LN blocks without dropout take twice the old step (tenth session, BENCHMARKS.md): two
     # seeds each, test MT-VG 43.0 / 43.6% against 36.2 / 32.4% at 1e-3, whole val 45.3 / 41.7% against
@@ -88,7 +91,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # read 8 points off the whole split for one seed (BENCHMARKS.md); 5-10 s per eval
     c.train.eval_batches = 10
     c.train.ckpt_every = 550
-    # ~9 batch shapes at ~25 s of compiling each: a resumed run, R1 / R2 and sweep arms reuse them
+    # 6 batch shapes at 25-45 s of compiling each: a resumed run, R1 / R2 and sweep arms reuse them
     c.train.compile_cache = "~/.cache/sinvig_jax/xla"
     c.train.label_smoothing = 0.0
     c.train.bin_label_sigma = 10.0
@@ -104,5 +107,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.data.batch_size = 8
         c.data.num_workers = 0
         c.data.bucket_window = 0  # one batch shape: one compile
+        c.data.batch_shapes = ()  # (those of the full config's buckets)
         c.train.compile_cache = ""  # tests and quick checks leave no cache behind
     return c
