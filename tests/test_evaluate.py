@@ -291,14 +291,23 @@ def test_summarize_boxes_splits_finding_objects_from_choosing_the_target(world):
     assert grounding.hit_objects(pred, data).tolist() == [recs[0].target, other[1], -1]
     # the one wrong object: is the request's candidate and of the target's category, or not
     m1 = recs[1].meta
-    assert s["wrong_object"] == {"n": 1, "request_candidate": float(other[1] in m1["candidates0"]),
-                                 "same_category": float(recs[1].labels[other[1]] == recs[1].labels[recs[1].target])}
+    wo = s["wrong_object"]
+    assert {k: wo[k] for k in ("n", "request_candidate", "same_category")} == {
+        "n": 1, "request_candidate": float(other[1] in m1["candidates0"]),
+        "same_category": float(recs[1].labels[other[1]] == recs[1].labels[recs[1].target])}
     # every wrong pick of a Guesser that picks among the request's candidates is one of them
     data = ecommon.EvalData.load(world["data"], "test")
     pick = [next((c for c in r.meta["candidates0"] if c != r.target), r.target) for r in data.records]
     wo = grounding.wrong_objects(np.stack([r.boxes[c] for r, c in zip(data.records, pick, strict=True)]), data)
     assert wo["n"] == sum(c != r.target for r, c in zip(data.records, pick, strict=True)) > 0
     assert wo["request_candidate"] == 1.0
+    for key in ("picks", "candidates"):  # each such pick / candidate is ruled out by one kind of turn
+        assert sum(v[key] for v in wo["excluded_by"].values()) == pytest.approx(1.0)
+    m = {"dialogue": [{"question": {"kind": "yn"}, "answer": {"polarity": "no"}, "after": [1, 2, 3]},
+                      {"question": {"kind": "open"}, "answer": {"polarity": None}, "after": [1, 2]},
+                      {"question": {"kind": "yn"}, "answer": {"polarity": "yes"}, "after": [1]}]}
+    assert [grounding.excluding_turn(m, o) for o in (4, 3, 2, 1)] == ["no", "open", "yes", "none"]
+    assert grounding.excluding_turn({"dialogue": [{"topic": "colour"}]}, 2) == "unknown"
     plain = ecommon.EvalData([dataclasses.replace(recs[0], meta={})], split="test")
     assert grounding.wrong_objects(pred[:1], plain) is None
 

@@ -54,10 +54,34 @@ def wrong_objects(pred: np.ndarray, data: EvalData) -> dict[str, Any] | None:
     obj = hit_objects(pred, data)
     wrong = [(r, int(o)) for r, o in zip(data.records, obj, strict=True) if o >= 0 and o != r.target]
     if not wrong:
-        return {"n": 0, "request_candidate": None, "same_category": None}
+        return {"n": 0, "request_candidate": None, "same_category": None, "excluded_by": None}
+    # Of the wrong picks the request fits, the kind of turn that ruled each out, against how the
+    # candidates the answers rule out are ruled out over all the records (`base`): a kind that
+    # rules out more of the picks than of the candidates is one the Guesser does not follow.
+    picked = [excluding_turn(r.meta, o) for r, o in wrong if o in r.meta["candidates0"]]
+    base = [excluding_turn(r.meta, o) for r in data.records for o in r.meta["candidates0"] if o != r.target]
     return {"n": len(wrong),
             "request_candidate": float(np.mean([o in r.meta["candidates0"] for r, o in wrong])),
-            "same_category": float(np.mean([r.labels[o] == r.labels[r.target] for r, o in wrong]))}
+            "same_category": float(np.mean([r.labels[o] == r.labels[r.target] for r, o in wrong])),
+            "excluded_by": {k: {"picks": float(np.mean([p == k for p in picked])) if picked else None,
+                                "candidates": float(np.mean([b == k for b in base]))}
+                            for k in sorted(set(base) | set(picked))} if base else None}
+
+
+def excluding_turn(meta: dict[str, Any], obj: int) -> str:
+    """The kind of the first tabletop turn whose remaining set (`dialogue[i].after`) leaves out `obj`,
+    a candidate of the request: 'yes' / 'no' (the answer to a yes/no question), 'open' (an answer
+    naming a value: a colour, a position, ...), 'none' (no turn rules it out; a dialogue that ends
+    with it still in), or 'unknown' (meta without the remaining sets)."""
+    for turn in meta["dialogue"]:
+        if "after" not in turn:
+            return "unknown"  # a world version without the remaining sets
+        if obj not in turn["after"]:
+            q, a = turn.get("question") or {}, turn.get("answer") or {}
+            if q.get("kind") == "yn" and a.get("polarity") in ("yes", "no"):
+                return str(a["polarity"])
+            return "open"
+    return "none"
 
 
 def summarize_boxes(pred: np.ndarray, data: EvalData) -> dict[str, Any]:
