@@ -13,7 +13,9 @@
 
 Each reports the success rate on all records and on the records whose dialogue has >= 1 turn (where
 asking was needed), and the mean IoU. On tabletop records each also carries `by_clue` (see
-`clue_breakdown`): the success rate split by what the scene and dialogue asked of the Guesser.
+`clue_breakdown`): the success rate split by what the scene and dialogue asked of the Guesser, and
+`wrong_object` (see `wrong_objects`): what the boxes on a wrong object are on, and which kind of turn
+(a "yes", a "no", an open answer) ruled that object out.
 """
 
 from __future__ import annotations
