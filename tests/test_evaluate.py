@@ -308,6 +308,7 @@ def test_summarize_boxes_splits_finding_objects_from_choosing_the_target(world):
                       {"question": {"kind": "yn"}, "answer": {"polarity": "yes"}, "after": [1]}]}
     assert [grounding.excluding_turn(m, o) for o in (4, 3, 2, 1)] == ["no", "open", "yes", "none"]
     assert grounding.excluding_turn({"dialogue": [{"topic": "colour"}]}, 2) == "unknown"
+    assert grounding.excluding_turn({"candidates0": [1, 2]}, 2) == "none"  # meta without turns
     plain = ecommon.EvalData([dataclasses.replace(recs[0], meta={})], split="test")
     assert grounding.wrong_objects(pred[:1], plain) is None
 

@@ -75,7 +75,7 @@ def excluding_turn(meta: dict[str, Any], obj: int) -> str:
     a candidate of the request: 'yes' / 'no' (the answer to a yes/no question), 'open' (an answer
     naming a value: a colour, a position, ...), 'none' (no turn rules it out; a dialogue that ends
     with it still in), or 'unknown' (meta without the remaining sets)."""
-    for turn in meta["dialogue"]:
+    for turn in meta.get("dialogue", ()):
         if "after" not in turn:
             return "unknown"  # a world version without the remaining sets
         if obj not in turn["after"]:
