@@ -583,6 +583,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                 ckpt.save(step, state.as_dict(), train_iter.get_state(), config, metrics=eval_metrics)
     finally:
         bar.close()
+        train_iter.close()  # stops grain's worker processes and frees their shared-memory batches
         ckpt.close()
         writer.close()
     last["compile_s"] = compile_s
