@@ -263,9 +263,10 @@ def render_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
             notes.append(f"  - on another object than the target ({wo['n']}): one the request fits "
                          f"{_pct(wo['request_candidate'])}, of the target's category {_pct(wo['same_category'])}.")
             if wo.get("excluded_by"):
-                notes.append("  - the turn that rules out those the request fits (share of the picks / of all such "
-                             "candidates): " + ", ".join(f"{k} {_pct(v['picks'])} / {_pct(v['candidates'])}"
-                                                         for k, v in wo["excluded_by"].items()) + ".")
+                notes.append("  - the turn that rules out those the request fits (picks, their share / the share "
+                             "of all such candidates): " + ", ".join(
+                                 f"{kind} {e['n']} ({_pct(e['picks'])}) / {_pct(e['candidates'])}"
+                                 for kind, e in wo["excluded_by"].items()) + ".")
     for name in ("ivg", "ivg_user", "hri"):
         if name in sec:
             s = sec[name]

@@ -298,7 +298,8 @@ def test_summarize_boxes_splits_finding_objects_from_choosing_the_target(world):
     # every wrong pick of a Guesser that picks among the request's candidates is one of them
     data = ecommon.EvalData.load(world["data"], "test")
     pick = [next((c for c in r.meta["candidates0"] if c != r.target), r.target) for r in data.records]
-    wo = grounding.wrong_objects(np.stack([r.boxes[c] for r, c in zip(data.records, pick, strict=True)]), data)
+    boxes = np.stack([r.boxes[c] for r, c in zip(data.records, pick, strict=True)])
+    wo = grounding.wrong_objects(grounding.hit_objects(boxes, data), data)
     assert wo["n"] == sum(c != r.target for r, c in zip(data.records, pick, strict=True)) > 0
     assert wo["request_candidate"] == 1.0
     for key in ("picks", "candidates"):  # each such pick / candidate is ruled out by one kind of turn
@@ -310,7 +311,7 @@ def test_summarize_boxes_splits_finding_objects_from_choosing_the_target(world):
     assert grounding.excluding_turn({"dialogue": [{"topic": "colour"}]}, 2) == "unknown"
     assert grounding.excluding_turn({"candidates0": [1, 2]}, 2) == "none"  # meta without turns
     plain = ecommon.EvalData([dataclasses.replace(recs[0], meta={})], split="test")
-    assert grounding.wrong_objects(pred[:1], plain) is None
+    assert grounding.wrong_objects(grounding.hit_objects(pred[:1], plain), plain) is None
 
 
 def test_clue_breakdown_groups_by_candidates_mode_deciding_turn_and_held_out_parts(world):

@@ -30,11 +30,6 @@ from sinvig_jax.inference import box_tokens_to_pixels
 from sinvig_jax.prompts import Task
 
 
-def object_hits(pred: np.ndarray, data: EvalData) -> np.ndarray:
-    """[N] bool: the box has IoU > 0.5 with SOME annotated object of its scene (`Record.boxes`)."""
-    return hit_objects(pred, data) >= 0
-
-
 def hit_objects(pred: np.ndarray, data: EvalData) -> np.ndarray:
     """[N] int: the index (in `Record.boxes`) of the object the box is on (its largest IoU, when
     > 0.5), -1 where it is on none."""
@@ -45,29 +40,39 @@ def hit_objects(pred: np.ndarray, data: EvalData) -> np.ndarray:
     return np.asarray(out, np.int64)
 
 
-def wrong_objects(pred: np.ndarray, data: EvalData) -> dict[str, Any] | None:
-    """What the Guesser picked where its box is on an object other than the target (tabletop records;
-    None for others): the share of those objects that the initial request fits (`candidates0`: the
-    request read right, the dialogue not used) and the share of the target's category (`labels`).
-    A Guesser that reads the request but not the answers has request_candidate 1.0."""
+def tabletop_metas(data: EvalData) -> list[dict[str, Any]] | None:
+    """The records' tabletop meta (with the request's candidates and the dialogue's remaining sets), or
+    None unless every record has it."""
     metas = [r.meta for r in data.records]
-    if not metas or not all(isinstance(m, dict) and "candidates0" in m for m in metas):
+    if not metas or not all(isinstance(m, dict) and m.get("world") == "tabletop" and "candidates0" in m
+                            and "dialogue" in m for m in metas):
         return None
-    obj = hit_objects(pred, data)
-    wrong = [(r, int(o)) for r, o in zip(data.records, obj, strict=True) if o >= 0 and o != r.target]
+    return metas
+
+
+def wrong_objects(objects: np.ndarray, data: EvalData) -> dict[str, Any] | None:
+    """What the Guesser picked where its box is on an object other than the target (`objects`: the
+    `hit_objects` of its boxes; tabletop records, None for others): the share of those objects that
+    the initial request fits (`candidates0`: the request read right, the dialogue not used) and the
+    share of the target's category (`labels`). A Guesser that reads the request but not the answers
+    has request_candidate 1.0."""
+    if tabletop_metas(data) is None:
+        return None
+    wrong = [(r, int(o)) for r, o in zip(data.records, objects, strict=True) if o >= 0 and o != r.target]
     if not wrong:
         return {"n": 0, "request_candidate": None, "same_category": None, "excluded_by": None}
-    # Of the wrong picks the request fits, the kind of turn that ruled each out, against how the
-    # candidates the answers rule out are ruled out over all the records (`base`): a kind that
-    # rules out more of the picks than of the candidates is one the Guesser does not follow.
+    # Of the wrong picks the request fits, the kind of turn that ruled each out (`n` of them, and
+    # their share), against how the candidates the answers rule out are ruled out over all the
+    # records: a kind that rules out more of the picks than of the candidates is one the Guesser
+    # does not follow.
     picked = [excluding_turn(r.meta, o) for r, o in wrong if o in r.meta["candidates0"]]
     base = [excluding_turn(r.meta, o) for r in data.records for o in r.meta["candidates0"] if o != r.target]
+    kinds = sorted(set(base) | set(picked))
     return {"n": len(wrong),
             "request_candidate": float(np.mean([o in r.meta["candidates0"] for r, o in wrong])),
             "same_category": float(np.mean([r.labels[o] == r.labels[r.target] for r, o in wrong])),
-            "excluded_by": {k: {"picks": float(np.mean([p == k for p in picked])) if picked else None,
-                                "candidates": float(np.mean([b == k for b in base]))}
-                            for k in sorted(set(base) | set(picked))} if base else None}
+            "excluded_by": {k: {"n": picked.count(k), "picks": picked.count(k) / len(picked) if picked else None,
+                                "candidates": base.count(k) / len(base)} for k in kinds} if base else None}
 
 
 def excluding_turn(meta: dict[str, Any], obj: int) -> str:
@@ -96,7 +101,8 @@ def summarize_boxes(pred: np.ndarray, data: EvalData) -> dict[str, Any]:
     records `wrong_object` says which other objects it picked (`wrong_objects`)."""
     iou = metrics.box_iou(pred, data.target_boxes())
     hit = iou > 0.5
-    on_object = object_hits(pred, data)
+    objects = hit_objects(pred, data)
+    on_object = objects >= 0
     with_turns = np.asarray([len(r.turns) > 0 for r in data.records])
     sr, n = metrics.success_rate(hit)
     sr_t, n_t = metrics.success_rate(hit[with_turns])
@@ -107,7 +113,7 @@ def summarize_boxes(pred: np.ndarray, data: EvalData) -> dict[str, Any]:
             "target_given_object": float(hit[on_object].mean()) if on_object.any() else None,
             "chance_given_object": float(np.mean([1.0 / len(r.boxes) for r in data.records])) if n else None,
             "by_clue": clue_breakdown(hit, on_object, data),
-            "wrong_object": wrong_objects(pred, data),
+            "wrong_object": wrong_objects(objects, data),
             "_iou": iou}
 
 
@@ -137,9 +143,8 @@ def clue_breakdown(hit: np.ndarray, on_object: np.ndarray, data: EvalData) -> di
     (attribute description, gesture, ordinal selector, affordance), by `deciding_clue` and by
     `held_out`. Each group: n, success rate, and the share of boxes on some object that are on the
     target."""
-    metas = [r.meta for r in data.records]
-    if not metas or not all(isinstance(m, dict) and m.get("world") == "tabletop" and "candidates0" in m
-                            and "dialogue" in m for m in metas):
+    metas = tabletop_metas(data)
+    if metas is None:
         return None
     keys = {"initial_candidates": [str(n) if n < 4 else "4+" for n in (len(m["candidates0"]) for m in metas)],
             "request_mode": [str(m.get("mode", "?")) for m in metas],
