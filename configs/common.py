@@ -25,6 +25,8 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.batch_size = 32  # global batch
     c.data.num_workers = 0  # grain worker processes (0 = in-process)
     c.data.shuffle_seed = 0
+    # training: the Guesser's task weight times this on records with a 'no' answer (tabletop meta)
+    c.data.negation_guesser_weight = 1.0
     c.data.hflip = 0.0  # training: probability of mirroring an example (image, boxes, left/right words)
     # Length-bucketed training batches (input_pipeline "Length buckets"): windows of bucket_window
     # batches sorted by text length, each batch's text cut to the smallest bucket >= its longest row.

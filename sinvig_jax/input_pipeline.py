@@ -481,6 +481,17 @@ def expand_record(record: rec_lib.Record, tokenizer: tk.Tokenizer, config,
     return _expand(record, tokenizer, config, rng, task_weights(config))
 
 
+def has_negative_answer(record: rec_lib.Record) -> bool:
+    """Whether some turn answers a yes/no question with 'no', by the tabletop world's meta
+    (`dialogue[i].question.kind` 'yn', `.answer.polarity` 'no'); False for records without it."""
+    meta = record.meta if isinstance(record.meta, dict) else {}
+    for turn in meta.get("dialogue") or ():
+        q, a = (turn or {}).get("question") or {}, (turn or {}).get("answer") or {}
+        if q.get("kind") == "yn" and a.get("polarity") == "no":
+            return True
+    return False
+
+
 def sample_example(record: rec_lib.Record, tokenizer: tk.Tokenizer, config, rng: np.random.Generator,
                    weights: Mapping[Task, float] | None = None) -> dict[str, np.ndarray] | None:
     """ONE example of a record, its task drawn by weight among the applicable tasks (training).
@@ -499,6 +510,11 @@ def sample_example(record: rec_lib.Record, tokenizer: tk.Tokenizer, config, rng:
     if flipped:
         record = hflip_record(record)
     p = np.asarray([weights[t] for t in tasks])
+    negation = float(config.data.get("negation_guesser_weight", 1.0))
+    if negation <= 0:
+        raise ValueError(f"config.data.negation_guesser_weight must be > 0, got {negation}")
+    if negation != 1.0 and Task.GUESSER in tasks and has_negative_answer(record):
+        p[tasks.index(Task.GUESSER)] *= negation
     task = tasks[int(rng.choice(len(tasks), p=p / p.sum()))]
     n = len(record.turns)
     if task in (Task.QUESTIONER, Task.ORACLE_ANSWER):

@@ -167,6 +167,31 @@ def test_sampling_follows_task_weights(tokenizer, tmp_path):
     assert abs(share - 0.75) < 0.07, share
 
 
+def test_negation_guesser_weight_raises_the_guesser_share_on_records_with_a_no(tokenizer, tmp_path):
+    no = {"candidates0": [0, 1], "dialogue": [{"question": {"kind": "yn"}, "answer": {"polarity": "no"},
+                                               "after": [1]}]}
+    yes = {"candidates0": [0, 1], "dialogue": [{"question": {"kind": "yn"}, "answer": {"polarity": "yes"},
+                                                "after": [1]}]}
+    one = TURNS[:1]
+    assert ip.has_negative_answer(_record(turns=one, meta=no))
+    assert not ip.has_negative_answer(_record(turns=one, meta=yes))
+    assert not ip.has_negative_answer(_record(turns=one))  # no meta: no reweighting
+
+    def share(meta, weight):
+        cfg = _config(tmp_path, {}, tasks={"guesser": 1.0, "stop": 1.0})
+        cfg.data.negation_guesser_weight = weight
+        rng = np.random.default_rng(0)
+        ids = [int(ip.sample_example(_record(turns=one, meta=meta), tokenizer, cfg, rng)["task_id"])
+               for _ in range(400)]
+        return np.mean(np.asarray(ids) == ip.TASK_IDS[Task.GUESSER])
+
+    assert abs(share(no, 3.0) - 0.75) < 0.07  # 3 : 1
+    assert abs(share(yes, 3.0) - 0.5) < 0.07  # untouched
+    assert abs(share(no, 1.0) - 0.5) < 0.07
+    with pytest.raises(ValueError, match="negation_guesser_weight"):
+        share(no, 0.0)
+
+
 def test_preprocess_image_warps_to_square_in_range():
     for data in (_png(40, 20), _png(40, 20, "JPEG"), Image.open(io.BytesIO(_png(40, 20)))):
         x = ip.preprocess_image(data, S)
