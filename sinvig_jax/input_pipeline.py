@@ -481,15 +481,20 @@ def expand_record(record: rec_lib.Record, tokenizer: tk.Tokenizer, config,
     return _expand(record, tokenizer, config, rng, task_weights(config))
 
 
+def answer_kind(turn: Mapping[str, Any]) -> str:
+    """A tabletop meta turn's answer (`dialogue[i]`): 'yes' / 'no' to a yes/no question
+    (`question.kind` 'yn', `answer.polarity`), else 'open' (an answer naming a value)."""
+    q, a = turn.get("question") or {}, turn.get("answer") or {}
+    if q.get("kind") == "yn" and a.get("polarity") in ("yes", "no"):
+        return str(a["polarity"])
+    return "open"
+
+
 def has_negative_answer(record: rec_lib.Record) -> bool:
     """Whether some turn answers a yes/no question with 'no', by the tabletop world's meta
-    (`dialogue[i].question.kind` 'yn', `.answer.polarity` 'no'); False for records without it."""
+    (`answer_kind`); False for records without it."""
     meta = record.meta if isinstance(record.meta, dict) else {}
-    for turn in meta.get("dialogue") or ():
-        q, a = (turn or {}).get("question") or {}, (turn or {}).get("answer") or {}
-        if q.get("kind") == "yn" and a.get("polarity") == "no":
-            return True
-    return False
+    return any(answer_kind(turn) == "no" for turn in meta.get("dialogue") or ())
 
 
 def sample_example(record: rec_lib.Record, tokenizer: tk.Tokenizer, config, rng: np.random.Generator,

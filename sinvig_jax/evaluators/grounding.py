@@ -27,6 +27,7 @@ import numpy as np
 from sinvig_jax import metrics
 from sinvig_jax.evaluators.common import EvalData, Role, generate
 from sinvig_jax.inference import box_tokens_to_pixels
+from sinvig_jax.input_pipeline import answer_kind
 from sinvig_jax.prompts import Task
 
 
@@ -84,10 +85,7 @@ def excluding_turn(meta: dict[str, Any], obj: int) -> str:
         if "after" not in turn:
             return "unknown"  # a world version without the remaining sets
         if obj not in turn["after"]:
-            q, a = turn.get("question") or {}, turn.get("answer") or {}
-            if q.get("kind") == "yn" and a.get("polarity") in ("yes", "no"):
-                return str(a["polarity"])
-            return "open"
+            return answer_kind(turn)
     return "none"
 
 
