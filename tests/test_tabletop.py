@@ -207,6 +207,14 @@ def test_records_round_trip_and_cli(tmp_path):
     assert stats["splits"]["hri"]["count"] == 6
     recs = list(read_records(tmp_path / "train.arrayrecord"))
     assert len(recs) == 20
+    # the answer counts in the stats are those of the records' meta
+    kinds = [("open" if t["question"]["kind"] != "yn" else t["answer"]["polarity"]) for r in recs
+             for t in r.meta["dialogue"]]
+    train_stats = stats["splits"]["train"]
+    assert train_stats["answer_kinds"] == {k: kinds.count(k) for k in sorted(set(kinds))}
+    assert train_stats["dialogues_with_no"] == sum(
+        any(t["question"]["kind"] == "yn" and t["answer"]["polarity"] == "no" for t in r.meta["dialogue"])
+        for r in recs)
     for i, r in enumerate(recs):
         r.validate(require_dialogue=True)
         assert r.to_bytes() == generate_example(WorldConfig.small(n_train=20), "train", i).to_record().to_bytes()

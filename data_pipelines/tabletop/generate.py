@@ -225,6 +225,7 @@ def _summary(ex: Example) -> dict:
     if ex.labeled:
         s.update({"ambiguous": ex.ambiguous, "turns": len(ex.turns), "style": ex.style, "mode": ex.mode,
                   "topics": [t.question.topic for t in ex.turns], "kinds": [t.question.kind for t in ex.turns],
+                  "answers": [t.answer.polarity if t.question.kind == "yn" else "open" for t in ex.turns],
                   "heldout_combo": ex.heldout_combo, "hri_subset": ex.hri_subset,
                   "n_candidates0": len(ex.candidates0),
                   "text": [ex.request, *[x for t in ex.turns for x in (t.q_text, t.a_text)], *_sentences(ex.caption)]})
@@ -247,6 +248,7 @@ class _SplitStats:
         self.objects = collections.Counter()
         self.turns = collections.Counter()
         self.topics = collections.Counter()
+        self.answers = collections.Counter()
         self.styles = collections.Counter()
         self.modes = collections.Counter()
         self.hri = collections.Counter()
@@ -262,6 +264,8 @@ class _SplitStats:
             self.c["candidates0"] += s["n_candidates0"]
             self.turns[s["turns"]] += 1
             self.topics.update(s["topics"])
+            self.answers.update(s["answers"])
+            self.c["with_no"] += "no" in s["answers"]
             self.styles[s["style"]] += 1
             self.modes[s["mode"]] += 1
             if s["hri_subset"]:
@@ -276,6 +280,7 @@ class _SplitStats:
                 "mean_turns": round(self.c["turns"] / self.n, 4),
                 "mean_initial_candidates": round(self.c["candidates0"] / self.n, 4),
                 "turns_hist": _hist(self.turns), "question_topics": _hist(self.topics),
+                "answer_kinds": _hist(self.answers), "dialogues_with_no": self.c["with_no"],
                 "styles": _hist(self.styles), "request_modes": _hist(self.modes),
                 "heldout_combo_targets": self.c["heldout_combo"],
             })
