@@ -347,6 +347,22 @@ def test_coord_planes_and_coord_channels():
     assert coord["params"]["stem_conv"]["kernel"].shape[2] == 5  # RGB + x + y
 
 
+def test_patch_stem_keeps_the_stride_and_refuses_bad_inputs():
+    """`stem='patch'` (one 4x4/4 conv) gives the conv stem's grid and channels from different stem
+    weights, and refuses sides not divisible by 4 or an unknown stem."""
+    x = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (2, 32, 32, 3)), jnp.float32)
+    conv, patch = ResNet(depth=18, width=8, num_stages=2), ResNet(depth=18, width=8, num_stages=2, stem="patch")
+    vc, vp = conv.init(jax.random.key(0), x), patch.init(jax.random.key(0), x)
+    assert vp["params"]["stem_conv"]["kernel"].shape == (4, 4, 3, 8)
+    assert vc["params"]["stem_conv"]["kernel"].shape == (7, 7, 3, 8)
+    assert patch.apply(vp, x).shape == conv.apply(vc, x).shape == (2, 4, 4, 16)
+    with pytest.raises(ValueError, match="divisible by 4"):
+        patch.apply(vp, x[:, :30, :30])
+    with pytest.raises(ValueError, match="unknown resnet stem"):
+        ResNet(depth=18, width=8, num_stages=2, stem="pool").init(jax.random.key(0), x)
+    assert get_model_config("huge").resnet_stem == "conv"  # what pretrained backbones have
+
+
 def test_group_norm_groups_follow_gcd_with_channels():
     """`groups` caps GroupNorm's groups at gcd(groups, channels): at width 16 the default 32 is one
     channel per group (instance norm); groups=1 normalises all channels together (layer norm)."""

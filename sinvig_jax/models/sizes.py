@@ -56,6 +56,7 @@ def _base() -> ml_collections.ConfigDict:
     c.resnet_depth = 50
     c.resnet_width = 64
     c.resnet_stages = 3
+    c.resnet_stem = "conv"  # 'conv' (7x7/2 + max pool, as OFA) | 'patch' (4x4/4): models/resnet.py STEMS
     c.norm = "group"  # 'group' | 'batch' | 'frozen_batch' (see module docstring)
     c.norm_groups = 32  # GroupNorm groups at most: gcd(norm_groups, channels) (models/resnet.py)
     c.image_size = 256
