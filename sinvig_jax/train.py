@@ -436,7 +436,9 @@ def enable_compile_cache(path: str) -> str:
 
 def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | None = None) -> dict[str, Any]:
     """Trains (or resumes) in `workdir`; returns the final metrics. `stop_after` ends early at that step
-    (tests use it to simulate an interrupted run)."""
+    (tests use it to simulate an interrupted run). Called from a script, keep the call under
+    `if __name__ == "__main__":`: with data.num_workers > 0 grain's workers are spawned processes that
+    import the main module, and an unguarded call would start a training run in each of them."""
     from sinvig_jax import input_pipeline
     from sinvig_jax.inference import make_grounder
     from sinvig_jax.tokenizer import Tokenizer
