@@ -36,7 +36,7 @@ RESNET_SPECS: dict[int, tuple[str, tuple[int, ...]]] = {
 NORMS = ("batch", "group", "frozen_batch")
 # The stem, both of stride 4: 'conv' = 7x7/2 conv + 3x3/2 max pool (torchvision / OFA, what pretrained
 # backbones have); 'patch' = one 4x4/4 conv, non-overlapping patches (ConvNeXt's patchify stem), which
-# skips the full-resolution-by-half activation and the max pool: at 96 px, width 16, batch 32 on 2 CPU
+# skips the half-resolution activation and the max pool: at 96 px, width 16, batch 32 on 2 CPU
 # cores the stem's forward+backward is 7 ms against 80 (50 of them the pool's gradient).
 STEMS = ("conv", "patch")
 
@@ -173,15 +173,14 @@ class ResNet(nn.Module):
         if self.stem == "patch":
             if x.shape[1] % 4 or x.shape[2] % 4:
                 raise ValueError(f"the patch stem needs image sides divisible by 4, got {x.shape[1]}x{x.shape[2]}")
-            x = nn.Conv(self.width, (4, 4), (4, 4), padding="VALID", use_bias=False, dtype=self.dtype,
-                        param_dtype=self.param_dtype, name="stem_conv")(x)
-            x = nn.relu(norm_layer(self.norm, "stem_norm", x, train=train, dtype=self.dtype,
-                                   param_dtype=self.param_dtype, groups=self.groups))
+            conv = nn.Conv(self.width, (4, 4), (4, 4), padding="VALID", use_bias=False, dtype=self.dtype,
+                           param_dtype=self.param_dtype, name="stem_conv")
         else:
-            x = nn.Conv(self.width, (7, 7), (2, 2), padding=[(3, 3), (3, 3)], use_bias=False,
-                        dtype=self.dtype, param_dtype=self.param_dtype, name="stem_conv")(x)
-            x = nn.relu(norm_layer(self.norm, "stem_norm", x, train=train, dtype=self.dtype,
-                                   param_dtype=self.param_dtype, groups=self.groups))
+            conv = nn.Conv(self.width, (7, 7), (2, 2), padding=[(3, 3), (3, 3)], use_bias=False,
+                           dtype=self.dtype, param_dtype=self.param_dtype, name="stem_conv")
+        x = nn.relu(norm_layer(self.norm, "stem_norm", conv(x), train=train, dtype=self.dtype,
+                               param_dtype=self.param_dtype, groups=self.groups))
+        if self.stem == "conv":
             x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=[(1, 1), (1, 1)])
         for stage in range(self.num_stages):
             for i in range(counts[stage]):
