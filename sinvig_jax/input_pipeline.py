@@ -105,6 +105,7 @@ import numpy as np
 from PIL import Image
 
 from data_pipelines import records as rec_lib
+from data_pipelines.tabletop.semantics import answer_kind
 from sinvig_jax import prompts
 from sinvig_jax import tokenizer as tk
 from sinvig_jax.prompts import Task
@@ -481,18 +482,9 @@ def expand_record(record: rec_lib.Record, tokenizer: tk.Tokenizer, config,
     return _expand(record, tokenizer, config, rng, task_weights(config))
 
 
-def answer_kind(turn: Mapping[str, Any]) -> str:
-    """A tabletop meta turn's answer (`dialogue[i]`): 'yes' / 'no' to a yes/no question
-    (`question.kind` 'yn', `answer.polarity`), else 'open' (an answer naming a value)."""
-    q, a = turn.get("question") or {}, turn.get("answer") or {}
-    if q.get("kind") == "yn" and a.get("polarity") in ("yes", "no"):
-        return str(a["polarity"])
-    return "open"
-
-
 def has_negative_answer(record: rec_lib.Record) -> bool:
     """Whether some turn answers a yes/no question with 'no', by the tabletop world's meta
-    (`answer_kind`); False for records without it."""
+    (`tabletop.semantics.answer_kind`); False for records without it."""
     meta = record.meta if isinstance(record.meta, dict) else {}
     return any(answer_kind(turn) == "no" for turn in meta.get("dialogue") or ())
 

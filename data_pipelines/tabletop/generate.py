@@ -20,7 +20,7 @@ from data_pipelines.tabletop import annotator, language, vocab
 from data_pipelines.tabletop.annotator import Turn
 from data_pipelines.tabletop.config import HRI_SUBSETS, LABELED_SPLITS, SPLIT_IDS, SPLITS, TRAINING_SPLITS, WorldConfig
 from data_pipelines.tabletop.scene import ObjectSpec, Scene, layout, render
-from data_pipelines.tabletop.semantics import Description, match
+from data_pipelines.tabletop.semantics import Description, answer_kind, match
 
 SOURCE = "tabletop"
 META_VERSION = 1
@@ -225,7 +225,7 @@ def _summary(ex: Example) -> dict:
     if ex.labeled:
         s.update({"ambiguous": ex.ambiguous, "turns": len(ex.turns), "style": ex.style, "mode": ex.mode,
                   "topics": [t.question.topic for t in ex.turns], "kinds": [t.question.kind for t in ex.turns],
-                  "answers": [t.answer.polarity if t.question.kind == "yn" else "open" for t in ex.turns],
+                  "answers": [answer_kind(t.to_json()) for t in ex.turns],
                   "heldout_combo": ex.heldout_combo, "hri_subset": ex.hri_subset,
                   "n_candidates0": len(ex.candidates0),
                   "text": [ex.request, *[x for t in ex.turns for x in (t.q_text, t.a_text)], *_sentences(ex.caption)]})

@@ -96,6 +96,15 @@ class Answer:
         return {"polarity": self.polarity, "attr": self.attr, "value": self.value}
 
 
+def answer_kind(turn: dict) -> str:
+    """A meta dialogue turn's answer (`Turn.to_json()`, a record's `meta.dialogue[i]`): 'yes' / 'no' to
+    a yes/no question (`question.kind` 'yn', `answer.polarity`), else 'open' (an answer naming a value)."""
+    q, a = turn.get("question") or {}, turn.get("answer") or {}
+    if q.get("kind") == "yn" and a.get("polarity") in ("yes", "no"):
+        return str(a["polarity"])
+    return "open"
+
+
 # -- geometry ------------------------------------------------------------------------------------
 
 

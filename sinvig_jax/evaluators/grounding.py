@@ -24,10 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from data_pipelines.tabletop.semantics import answer_kind
 from sinvig_jax import metrics
 from sinvig_jax.evaluators.common import EvalData, Role, generate
 from sinvig_jax.inference import box_tokens_to_pixels
-from sinvig_jax.input_pipeline import answer_kind
 from sinvig_jax.prompts import Task
 
 
