@@ -37,7 +37,7 @@ NORMS = ("batch", "group", "frozen_batch")
 # The stem, both of stride 4: 'conv' = 7x7/2 conv + 3x3/2 max pool (torchvision / OFA, what pretrained
 # backbones have); 'patch' = one 4x4/4 conv, non-overlapping patches (ConvNeXt's patchify stem), which
 # skips the half-resolution activation and the max pool: at 96 px, width 16, batch 32 on 2 CPU
-# cores the stem's forward+backward is 7 ms against 80 (50 of them the pool's gradient).
+# cores the stem's forward+backward is 6 ms against 81, 51 of them the pool's (benchmarks/bench_resnet.py).
 STEMS = ("conv", "patch")
 
 
