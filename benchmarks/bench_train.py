@@ -15,6 +15,7 @@ warm-up; FLOPs = 2 n^3) on the same devices. Synthetic batches of the config's s
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -129,10 +130,14 @@ def main(argv=None) -> int:
               f"{arm['batch']['enc_tokens'].shape[1]} / {arm['batch']['dec_inputs'].shape[1]} | "
               f"{step_s * 1e3:.1f} | {bs / step_s:.0f} | {arm['compile_s']:.1f} | {arm['flops'] / bs / 1e9:.3f} | "
               f"{achieved / 1e9:.1f} | {peak / 1e9:.1f} (n={n}) | {100 * achieved / peak:.1f}% | {arm['loss']:.6f} |")
-    print(f"config {a.config}; FLOPs from XLA's cost analysis of the compiled step (fwd+bwd); the peak is the "
-          f"best jitted f32 n x n matmul of this run; first loss = the warm-up step's")
+    print(f"config {a.config}; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}")
+    print("FLOPs from XLA's cost analysis of the compiled step (fwd+bwd); the peak is the "
+          "best jitted f32 n x n matmul of this run; first loss = the warm-up step's")
     return 0
 
 
 if __name__ == "__main__":
+    from sinvig_jax.malloc import reexec_with_tunables
+
+    reexec_with_tunables()  # as the trainer does; SINVIG_SYSTEM_MALLOC=1 measures without (malloc.py)
     raise SystemExit(main())

@@ -95,4 +95,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from sinvig_jax.malloc import reexec_with_tunables
+
+    reexec_with_tunables()  # as the trainer does; SINVIG_SYSTEM_MALLOC=1 measures without (malloc.py)
     raise SystemExit(main())

@@ -438,4 +438,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from sinvig_jax.malloc import reexec_with_tunables
+
+    reexec_with_tunables()  # once, with glibc settings that keep XLA's freed buffers (malloc.py)
     raise SystemExit(main())

@@ -621,4 +621,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from sinvig_jax.malloc import reexec_with_tunables
+
+    reexec_with_tunables()  # once, with glibc settings that keep XLA's freed buffers (malloc.py)
     raise SystemExit(main())
