@@ -601,18 +601,23 @@ def main(argv=None) -> int:
     p.add_argument("--config", required=True, help="configs/X.py[:arg]; override fields with --config.a.b=value")
     p.add_argument("--workdir", required=True, help="checkpoints, metrics.jsonl and tensorboard/ go here; "
                                                     "an existing workdir is resumed")
+    p.add_argument("--stop_after", type=int, default=None, metavar="STEP",
+                   help="stop at this step with a checkpoint (the schedule stays the config's: rerun "
+                        "without it to continue)")
     p.add_argument("--multihost", action="store_true", help="call jax.distributed.initialize() first")
     p.add_argument("--coordinator", default=None, help="host:port of process 0 (with --multihost)")
     p.add_argument("--num_processes", type=int, default=None)
     p.add_argument("--process_id", type=int, default=None)
     a = p.parse_args(argv)
+    if a.stop_after is not None and a.stop_after < 1:
+        p.error(f"--stop_after must be a step >= 1, got {a.stop_after}")
     config = config_lib.config_from_cli(a.config, overrides)
     setup_cli_logging()
     if a.multihost:
         jax.distributed.initialize(coordinator_address=a.coordinator, num_processes=a.num_processes,
                                    process_id=a.process_id)
     try:
-        final = train(config, a.workdir)
+        final = train(config, a.workdir, stop_after=a.stop_after)
     except (NonFiniteLossError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
