@@ -289,7 +289,7 @@ def _make_example(record: rec_lib.Record, task: Task, k: int, image: np.ndarray,
         k = 0
         prompt = prompts.build_prompt(task)
         try:
-            all_bins = np.stack([tk.box_to_bins(b, record.width, record.height) for b in record.boxes])
+            all_bins = tk.boxes_to_bins(record.boxes, record.width, record.height)
         except tk.BoxError as e:
             raise rec_lib.InvalidRecordError(f"record {record.name}: a box {e}") from e
         target = prompts.detection_target(record.labels, all_bins)
@@ -420,14 +420,14 @@ def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
     boxes = np.asarray(record.boxes, np.float64).reshape(-1, 4)
     descriptions = object_descriptions(record)
     owner = cell_objects(record, grid) if owner is None else owner
-    for cell, i in enumerate(owner):
-        if i < 0:
-            continue
-        try:
-            bins[cell] = tk.box_to_bins(boxes[i], record.width, record.height)
-        except tk.BoxError as e:
-            raise rec_lib.InvalidRecordError(f"record {record.name}: a box {e}") from e
-        ids = tok.encode(descriptions[i])[:max_words] if descriptions[i].strip() else []
+    held = owner >= 0
+    try:
+        bins[held] = tk.boxes_to_bins(boxes[owner[held]], record.width, record.height)
+    except tk.BoxError as e:
+        raise rec_lib.InvalidRecordError(f"record {record.name}: a box {e}") from e
+    for cell in np.flatnonzero(held):
+        d = descriptions[owner[cell]]
+        ids = tok.encode(d)[:max_words] if d.strip() else []
         words[cell, : len(ids)] = ids
     return {"region_words": words, "region_bins": bins, "target_cell": np.int32(_cell(record.target_box, record, grid)),
             "region_cands": np.full(n, -1, np.int32)}

@@ -61,6 +61,23 @@ def box_to_bins(box: Sequence[float], width: float, height: float, *, tolerance:
     return np.round(v * (NUM_BINS - 1)).astype(np.int32)
 
 
+def boxes_to_bins(boxes: Sequence[Sequence[float]] | np.ndarray, width: float, height: float, *,
+                  tolerance: float = 1.0) -> np.ndarray:
+    """`box_to_bins` of every row of a float [N, 4] array at once -> int32 [N, 4] (the same bins; a bad
+    row raises the BoxError `check_box` gives it, the first such row)."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    if not (np.isfinite(width) and np.isfinite(height)) or width <= 0 or height <= 0:
+        raise BoxError(f"invalid image size {width}x{height}")
+    with np.errstate(invalid="ignore"):
+        ok = (np.isfinite(b).all(-1) & (b[:, 2] > b[:, 0]) & (b[:, 3] > b[:, 1])
+              & (b[:, :2] >= -tolerance).all(-1) & (b[:, 2] <= width + tolerance) & (b[:, 3] <= height + tolerance))
+    if not ok.all():
+        check_box(b[int(np.argmin(ok))], width, height, tolerance=tolerance)  # raises, naming the problem
+    scale = np.array([width, height, width, height])
+    v = np.clip(np.clip(b, 0.0, scale) / scale, _LO, _HI)
+    return np.round(v * (NUM_BINS - 1)).astype(np.int32)
+
+
 def bins_to_box(bins: Sequence[int], width: float, height: float) -> np.ndarray:
     """Exact inverse of `box_to_bins` up to quantisation: int[4] bins -> float32 pixel xyxy box."""
     q = np.asarray(bins)

@@ -53,6 +53,24 @@ def test_bad_boxes_rejected(box, msg):
         tk.box_to_bins(box, 100, 120)
 
 
+def test_boxes_to_bins_equals_box_to_bins_row_by_row_and_names_the_first_bad_row():
+    rng = np.random.default_rng(1)
+    w, h = 96.0, 72.0
+    lo = rng.uniform(-1.0, 50.0, (300, 2))
+    boxes = np.concatenate([lo, lo + rng.uniform(0.01, 60.0, (300, 2))], -1).clip(max=[w + 1, h + 1, w + 1, h + 1])
+    boxes = boxes[(boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])]
+    want = np.stack([tk.box_to_bins(b, w, h) for b in boxes])
+    got = tk.boxes_to_bins(boxes, w, h)
+    assert got.dtype == np.int32
+    np.testing.assert_array_equal(got, want)
+    assert tk.boxes_to_bins(np.zeros((0, 4)), w, h).shape == (0, 4)
+    for bad, msg in [([0, 0, np.nan, 5], "non-finite"), ([10, 10, 5, 20], "degenerate"), ([0, 0, 10, 80], "outside")]:
+        with pytest.raises(tk.BoxError, match=msg):
+            tk.boxes_to_bins([[1, 1, 5, 5], bad, [10, 10, 5, 20]], w, h)
+    with pytest.raises(tk.BoxError, match="image size"):
+        tk.boxes_to_bins([[1, 1, 5, 5]], 0, h)
+
+
 def test_box_within_tolerance_is_clipped():
     np.testing.assert_array_equal(tk.box_to_bins([-0.5, 0, 100.5, 120], 100, 120), [1, 1, 998, 998])
 
