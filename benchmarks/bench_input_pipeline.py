@@ -4,6 +4,10 @@ Uses data/tabletop/train.arrayrecord (+ tokenizer.model) when present, otherwise
 tabletop-like records drawn with Pillow (96 px scenes of 3-7 coloured shapes, 0-5 Q/A turns):
 
   python benchmarks/bench_input_pipeline.py [--records 400] [--seconds 8] [--workers 0 1 2]
+  python benchmarks/bench_input_pipeline.py --config configs/tabletop_tiny.py [--config.k=v ...]
+
+--config measures a training config's own pipeline (its mixture, tasks, region targets, length buckets,
+image size) on its data.dir instead of the default one-source config below.
 
 Prints one markdown row per worker count. The trainer consumes ~300-1000 examples/s on a 2-core box.
 """
@@ -23,6 +27,7 @@ from PIL import Image, ImageDraw
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from data_pipelines import records as rec_lib  # noqa: E402
+from sinvig_jax import config_lib  # noqa: E402
 from sinvig_jax import input_pipeline as ip  # noqa: E402
 from sinvig_jax.tokenizer import Tokenizer  # noqa: E402
 
@@ -87,7 +92,9 @@ def measure(config, tok, workers: int, seconds: float) -> tuple[float, float]:
 
 
 def main(argv=None) -> int:
+    argv, overrides = config_lib.split_config_args(sys.argv[1:] if argv is None else argv)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", default=None, help="configs/X.py[:arg]: that config's pipeline on its data.dir")
     p.add_argument("--records", type=int, default=400)
     p.add_argument("--seconds", type=float, default=8.0)
     p.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2])
@@ -95,7 +102,10 @@ def main(argv=None) -> int:
 
     real = "data/tabletop"
     with tempfile.TemporaryDirectory() as tmp:
-        if all(os.path.exists(os.path.join(real, f)) for f in ("train.arrayrecord", "tokenizer.model")):
+        if a.config:
+            config = config_lib.config_from_cli(a.config, overrides)
+            tok, what = Tokenizer.load(config.tokenizer.path), f"{a.config} on {config.data.dir}"
+        elif all(os.path.exists(os.path.join(real, f)) for f in ("train.arrayrecord", "tokenizer.model")):
             data_dir, tok, what = real, Tokenizer.load(os.path.join(real, "tokenizer.model")), "data/tabletop/train"
         else:
             recs = synthetic_records(a.records)
@@ -103,7 +113,8 @@ def main(argv=None) -> int:
             text = [r.request for r in recs] + [r.caption for r in recs] + [s for r in recs for t in r.turns for s in t]
             tok = Tokenizer.train(text, os.path.join(tmp, "tok.model"), vocab_size=1536)
             data_dir, what = tmp, f"synthetic x{a.records}"
-        config = config_for(data_dir)
+        if not a.config:
+            config = config_for(data_dir)
         m = config.model
         print(f"data: {what}; image {m.image_size}px, enc {m.max_enc_text_len}, dec {m.max_dec_len}, "
               f"batch {config.data.batch_size}; {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
