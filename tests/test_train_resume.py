@@ -125,6 +125,13 @@ def test_missing_checkpoint_error(tmp_path):
         ckpt_lib.load_for_inference(str(tmp_path))
 
 
+def test_cli_stop_after_must_be_a_step(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:  # refused before any config, data or model is touched
+        train.main(["--config", "configs/tabletop_tiny.py", "--workdir", str(tmp_path / "w"), "--stop_after", "0"])
+    assert e.value.code == 2 and "--stop_after must be a step >= 1, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()
+
+
 def test_config_saved_with_checkpoint(runs):
     _, full, _, _ = runs
     root, step = ckpt_lib.resolve(full)
