@@ -106,15 +106,14 @@ def main(argv=None) -> int:
             config = config_lib.config_from_cli(a.config, overrides)
             tok, what = Tokenizer.load(config.tokenizer.path), f"{a.config} on {config.data.dir}"
         elif all(os.path.exists(os.path.join(real, f)) for f in ("train.arrayrecord", "tokenizer.model")):
-            data_dir, tok, what = real, Tokenizer.load(os.path.join(real, "tokenizer.model")), "data/tabletop/train"
+            config, what = config_for(real), "data/tabletop/train"
+            tok = Tokenizer.load(os.path.join(real, "tokenizer.model"))
         else:
             recs = synthetic_records(a.records)
             rec_lib.write_records(os.path.join(tmp, "train.arrayrecord"), recs)
             text = [r.request for r in recs] + [r.caption for r in recs] + [s for r in recs for t in r.turns for s in t]
             tok = Tokenizer.train(text, os.path.join(tmp, "tok.model"), vocab_size=1536)
-            data_dir, what = tmp, f"synthetic x{a.records}"
-        if not a.config:
-            config = config_for(data_dir)
+            config, what = config_for(tmp), f"synthetic x{a.records}"
         m = config.model
         print(f"data: {what}; image {m.image_size}px, enc {m.max_enc_text_len}, dec {m.max_dec_len}, "
               f"batch {config.data.batch_size}; {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")

@@ -56,15 +56,16 @@ def check_box(box: Sequence[float], width: float, height: float, *, tolerance: f
 
 def box_to_bins(box: Sequence[float], width: float, height: float, *, tolerance: float = 1.0) -> np.ndarray:
     """Pixel xyxy box of a `width` x `height` image -> int32[4] bin indices in [0, 999]."""
-    b = check_box(box, width, height, tolerance=tolerance)
-    v = np.clip(b / np.array([width, height, width, height]), _LO, _HI)
-    return np.round(v * (NUM_BINS - 1)).astype(np.int32)
+    b = np.asarray(box, np.float64)
+    if b.shape != (4,):
+        raise BoxError(f"box must have 4 coordinates x0 y0 x1 y1, got shape {b.shape}")
+    return boxes_to_bins(b[None], width, height, tolerance=tolerance)[0]
 
 
 def boxes_to_bins(boxes: Sequence[Sequence[float]] | np.ndarray, width: float, height: float, *,
                   tolerance: float = 1.0) -> np.ndarray:
-    """`box_to_bins` of every row of a float [N, 4] array at once -> int32 [N, 4] (the same bins; a bad
-    row raises the BoxError `check_box` gives it, the first such row)."""
+    """Pixel xyxy boxes float [N, 4] of a `width` x `height` image -> int32 [N, 4] bin indices in
+    [0, 999], all at once; a bad row raises the BoxError `check_box` gives it (the first such row)."""
     b = np.asarray(boxes, np.float64).reshape(-1, 4)
     if not (np.isfinite(width) and np.isfinite(height)) or width <= 0 or height <= 0:
         raise BoxError(f"invalid image size {width}x{height}")
