@@ -38,11 +38,11 @@ def category(op: str) -> str:
     return "other"
 
 
-def scope(op: str) -> str:
-    """'fwd|bwd: <the op's module path, layers merged>' for an HLO op_name."""
+def scope(op: str, depth: int = 3) -> str:
+    """'fwd|bwd: <the op's module path to `depth` parts, layers merged>' for an HLO op_name."""
     direction = "bwd" if "transpose(" in op else "fwd"
     parts = [p for p in op.split("/")[1:] if not p.startswith(("jit(", "jvp(", "transpose(")) and "locals" not in p]
-    return f"{direction}: " + re.sub(r"layer_\d+", "layer_*", "/".join(parts[:3]))
+    return f"{direction}: " + re.sub(r"layer_\d+", "layer_*", "/".join(parts[:depth]))
 
 
 def main(argv=None) -> int:
@@ -53,6 +53,7 @@ def main(argv=None) -> int:
     p.add_argument("--dec_len", type=int, default=None)
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--top", type=int, default=15)
+    p.add_argument("--depth", type=int, default=3, help="module-path parts per scope (deeper: finer groups)")
     rest, overrides = config_lib.split_config_args(sys.argv[1:] if argv is None else argv)
     a = p.parse_args(rest)
     config = config_lib.config_from_cli(a.config, overrides)
@@ -82,7 +83,7 @@ def main(argv=None) -> int:
                 unmapped += e.get("dur", 0)
             continue
         by_cat[category(op)] += e.get("dur", 0)
-        by_scope[scope(op)] += e.get("dur", 0)
+        by_scope[scope(op, a.depth)] += e.get("dur", 0)
     per_step = 1e3 * a.steps  # trace durations are in microseconds
     print("| category | ms / step |\n|---|---|")
     for k, v in by_cat.most_common():

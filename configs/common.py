@@ -48,6 +48,10 @@ def base_config() -> ml_collections.ConfigDict:
     c.optim.schedule = "cosine"  # cosine | polynomial | constant
     c.optim.warmup_frac = 0.06
     c.optim.end_lr_frac = 0.0
+    # optim.name='muon' only (optim.py): Muon's peak rate, momentum and weight decay on the hidden matrices
+    c.optim.muon_lr = 0.02
+    c.optim.muon_beta = 0.95
+    c.optim.muon_weight_decay = 0.0
 
     c.train = ml_collections.ConfigDict()
     c.train.total_steps = 1000

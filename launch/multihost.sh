@@ -7,6 +7,10 @@
 #
 # Every host feeds its own slice of the global batch (config.data.batch_size / process count) from its
 # own shard of the records; the workdir must be shared storage (checkpoints are written collectively).
+# CPU-only hosts work too: the trainer sets gloo as the CPU collectives (train.initialize_multihost;
+# tests/test_train.py::test_two_processes_match_one_device runs two processes on one machine).
+# Length-bucketed batches (data.bucket_window > 0) still need one process: pass
+# --config.data.bucket_window=0 for a multi-process run of the tabletop configs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:?usage: launch/multihost.sh WORKDIR [--config.k=v ...]}

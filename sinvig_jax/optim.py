@@ -1,12 +1,15 @@
-"""Optimiser from `config.optim`: AdamW, warmup + cosine/polynomial decay, clipping, decay mask."""
+"""Optimiser from `config.optim`: AdamW (or Muon on the hidden matrices), warmup + cosine/polynomial
+decay, clipping, decay mask."""
 
 from __future__ import annotations
 
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import optax
+from optax.contrib import MuonDimensionNumbers
 
 # Parameters whose leaf name is one of these are never weight-decayed (norm scales, biases, the
 # NormFormer per-head scales); kernels and embeddings are. Names, not ndim: scanned layers add a
@@ -36,15 +39,89 @@ def decay_mask(params: Any) -> Any:
     return jax.tree_util.tree_map_with_path(keep, params)
 
 
+# Muon's matrices: how each hidden kernel maps inputs to outputs (its reduction and output axes),
+# by the kernel's module name: (base ndim, reduction axes, output axes). Extra leading axes (the
+# layer axis of scanned layers) are batch axes, orthogonalised one slice at a time.
+_ATTN_IN = (3, (0,), (1, 2))  # query / key / value: [d_model, heads, head_dim]
+_ATTN_OUT = (3, (0, 1), (2,))  # out: [heads, head_dim, d_model]
+_DENSE = (2, (0,), (1,))
+_CONV = (4, (0, 1, 2), (3,))  # HWIO
+_MUON_MODULES = {"query": _ATTN_IN, "key": _ATTN_IN, "value": _ATTN_IN, "out": _ATTN_OUT}
+
+
+def muon_dimension_numbers(params: Any) -> Any:
+    """Per parameter, `MuonDimensionNumbers` for Muon's matrices or None for AdamW's.
+
+    Muon gets the transformer layers' kernels (attention and FFN), the image projection and the
+    ResNet's convolutions. AdamW keeps what is not a hidden matrix: embeddings (tokens, positions),
+    the grounding heads' projections, norm scales and biases (as in Jordan et al.'s Muon, whose
+    embeddings and output head stay on Adam)."""
+    def spec(path, x):
+        names = [str(getattr(k, "key", k)) for k in path]
+        if names[-1] != "kernel" or len(names) < 2:
+            return None
+        module = names[-2]
+        if names[0] == "resnet":
+            base = _CONV
+        elif any(n.startswith("layer_") or n == "layers" for n in names):
+            base = _MUON_MODULES.get(module, _DENSE)
+        elif module == "image_proj":
+            base = _DENSE
+        else:
+            return None
+        ndim, red, out = base
+        extra = x.ndim - ndim
+        if extra < 0:
+            raise ValueError(f"muon: {'/'.join(names)} has shape {x.shape}, expected {ndim} axes or more")
+        return MuonDimensionNumbers(reduction_axis=tuple(a + extra for a in red),
+                                    output_axis=tuple(a + extra for a in out))
+
+    return jax.tree_util.tree_map_with_path(spec, params)
+
+
+def decoupled_weight_decay(schedule: optax.Schedule, weight_decay: float, mask: Any
+                           ) -> optax.GradientTransformation:
+    """Adds -schedule(step) * weight_decay * param to the updates of the parameters `mask` (a tree of
+    bools or a function of the params) selects: AdamW's decay, after an optimiser that has none."""
+    def init(params):
+        del params
+        return optax.ScaleByScheduleState(count=jnp.zeros([], jnp.int32))
+
+    def update(updates, state, params=None):
+        if params is None:
+            raise ValueError("decoupled_weight_decay needs the params")
+        rate = schedule(state.count) * weight_decay
+        keep = mask(params) if callable(mask) else mask
+        updates = jax.tree.map(lambda u, p, k: u - rate * p if k else u, updates, params, keep)
+        return updates, optax.ScaleByScheduleState(count=optax.safe_increment(state.count))
+
+    return optax.GradientTransformation(init, update)
+
+
 def make_optimizer(c: ml_collections.ConfigDict, total_steps: int) -> tuple[optax.GradientTransformation,
                                                                             optax.Schedule]:
     """(optimizer, lr schedule). 'adam' and 'adamw' both use decoupled weight decay (as fairseq's
-    Adam with --weight-decay, which OFA/TiO trained with)."""
-    if c.name not in ("adam", "adamw"):
-        raise ValueError(f"unknown optim.name {c.name!r} (adam | adamw)")
+    Adam with --weight-decay, which OFA/TiO trained with).
+
+    'muon': optax.contrib.muon (Nesterov momentum `muon_beta`, its update orthogonalised by
+    Newton-Schulz) on the matrices of `muon_dimension_numbers`, at a peak rate of `muon_lr` on the same
+    warmup and decay, with weight decay `muon_weight_decay`; AdamW at `lr` on the other parameters.
+    The returned schedule is AdamW's (the one logged as `lr`)."""
+    if c.name not in ("adam", "adamw", "muon"):
+        raise ValueError(f"unknown optim.name {c.name!r} (adam | adamw | muon)")
     schedule = learning_rate_schedule(c, total_steps)
+    clip = optax.clip_by_global_norm(c.clip_norm) if c.clip_norm > 0 else optax.identity()
+    if c.name == "muon":
+        ratio = float(c.muon_lr) / float(c.lr)
+        muon = optax.contrib.muon(
+            lambda step: schedule(step) * ratio, beta=c.muon_beta, weight_decay=c.muon_weight_decay,
+            weight_decay_mask=decay_mask, adam_learning_rate=schedule, adam_b1=c.b1, adam_b2=c.b2,
+            eps=c.eps, adam_weight_decay=0.0, muon_weight_dimension_numbers=muon_dimension_numbers)
+        # optax's Muon decays every parameter of its AdamW side; the decay mask applies here instead
+        adam_decay = lambda params: jax.tree.map(  # noqa: E731
+            lambda keep, dims: keep and dims is None, decay_mask(params), muon_dimension_numbers(params),
+            is_leaf=lambda x: x is None or isinstance(x, MuonDimensionNumbers))
+        return optax.chain(clip, muon, decoupled_weight_decay(schedule, c.weight_decay, adam_decay)), schedule
     tx = optax.chain(
-        optax.clip_by_global_norm(c.clip_norm) if c.clip_norm > 0 else optax.identity(),
-        optax.adamw(schedule, b1=c.b1, b2=c.b2, eps=c.eps, weight_decay=c.weight_decay, mask=decay_mask),
-    )
+        clip, optax.adamw(schedule, b1=c.b1, b2=c.b2, eps=c.eps, weight_decay=c.weight_decay, mask=decay_mask))
     return tx, schedule

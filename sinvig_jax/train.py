@@ -594,6 +594,16 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     return last
 
 
+def initialize_multihost(coordinator: str | None = None, num_processes: int | None = None,
+                         process_id: int | None = None) -> None:
+    """`jax.distributed.initialize` (None: from the cluster's environment), with gloo as the CPU
+    backend's cross-process collectives, without which CPU processes cannot all-reduce (GPU and TPU
+    devices bring their own; the setting is then unused)."""
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
+                               process_id=process_id)
+
+
 def main(argv=None) -> int:
     argv, overrides = config_lib.split_config_args(sys.argv[1:] if argv is None else argv)
     p = argparse.ArgumentParser(prog="python -m sinvig_jax.train", description=__doc__,
@@ -614,8 +624,7 @@ def main(argv=None) -> int:
     config = config_lib.config_from_cli(a.config, overrides)
     setup_cli_logging()
     if a.multihost:
-        jax.distributed.initialize(coordinator_address=a.coordinator, num_processes=a.num_processes,
-                                   process_id=a.process_id)
+        initialize_multihost(a.coordinator, a.num_processes, a.process_id)
     try:
         final = train(config, a.workdir, stop_after=a.stop_after)
     except (NonFiniteLossError, FileNotFoundError, ValueError) as e:

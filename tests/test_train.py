@@ -85,6 +85,47 @@ def test_data_parallel_and_fsdp_match_one_device():
     assert any("fsdp" in tuple(x.sharding.spec) for x in mu)
 
 
+def test_two_processes_match_one_device():
+    """Multi-host for real: two processes (2 CPU devices each) joined by jax.distributed with gloo
+    collectives, each feeding its half of every batch, take the same 3 steps as one device."""
+    import json
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    c1 = tiny_config(data=1, fsdp=1)
+    orig = train.make_mesh
+    train.make_mesh = lambda mc, devices=None: orig(mc, jax.devices()[:1])
+    try:
+        base, _ = run_steps(c1)
+    finally:
+        train.make_mesh = orig
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0",
+           "JAX_PLATFORMS": "cpu"}
+    procs = [subprocess.Popen([sys.executable, os.path.join(root, "tests", "multihost_worker.py"),
+                               f"localhost:{port}", "2", str(i)], cwd=root, env=env, text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for i in range(2)]
+    outs = []
+    for p in procs:
+        try:
+            out, err = p.communicate(timeout=240)
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                q.kill()
+            raise
+        assert p.returncode == 0, err[-3000:]
+        outs.append(json.loads(out.strip().splitlines()[-1]))
+    assert sorted(o["process"] for o in outs) == [0, 1]
+    for o in outs:
+        assert o["processes"] == 2 and o["devices"] == 4 and o["finite"]
+        np.testing.assert_allclose(o["losses"], base, rtol=1e-4)
+
+
 def test_enable_compile_cache_keeps_one_already_in_use(tmp_path):
     from jax.experimental.compilation_cache import compilation_cache
 
@@ -123,6 +164,45 @@ def test_weight_decay_mask_and_schedule():
     s = optim.learning_rate_schedule(c, 100)
     assert float(s(0)) == 0.0 and abs(float(s(10)) - 1.0) < 1e-6 and abs(float(s(55)) - 0.5) < 1e-6
     assert float(s(100)) < 1e-6
+
+
+def test_muon_matrices_and_masked_decay():
+    dims = optim.MuonDimensionNumbers
+    params = {"encoder": {"layer_0": {"attn": {"query": {"kernel": jnp.ones((8, 2, 4)), "bias": jnp.ones((2, 4))},
+                                               "out": {"kernel": jnp.ones((2, 4, 8))}},
+                                      "ffn": {"wi": {"kernel": jnp.ones((8, 16))}}},
+                          "layers": {"ffn": {"wo": {"kernel": jnp.ones((3, 16, 8))}}}},  # scanned: [L, ...]
+              "resnet": {"conv1": {"kernel": jnp.ones((3, 3, 2, 4))}},
+              "token_embed": {"embedding": jnp.full((10, 8), 2.0)}, "ln": {"scale": jnp.ones(8)}}
+    d = optim.muon_dimension_numbers(params)
+    assert d["encoder"]["layer_0"]["attn"]["query"]["kernel"] == dims((0,), (1, 2))
+    assert d["encoder"]["layer_0"]["attn"]["out"]["kernel"] == dims((0, 1), (2,))
+    assert d["encoder"]["layer_0"]["ffn"]["wi"]["kernel"] == dims((0,), (1,))
+    assert d["encoder"]["layers"]["ffn"]["wo"]["kernel"] == dims((1,), (2,))  # the layer axis is a batch axis
+    assert d["resnet"]["conv1"]["kernel"] == dims((0, 1, 2), (3,))
+    assert d["token_embed"]["embedding"] is None and d["ln"]["scale"] is None
+    assert d["encoder"]["layer_0"]["attn"]["query"]["bias"] is None
+
+    c = common.base_config().optim
+    c.update(name="muon", lr=0.1, muon_lr=0.5, warmup_frac=0.0, schedule="constant", weight_decay=0.5,
+             clip_norm=0.0)
+    tx, _ = optim.make_optimizer(c, 10)
+    rng = np.random.default_rng(0)
+    grads = jax.tree.map(lambda p: jnp.asarray(rng.normal(size=p.shape), jnp.float32), params)
+    _, state = tx.update(grads, tx.init(params), params)  # step 0 is the warmup's first, at rate 0
+    updates, _ = tx.update(grads, state, params)
+    # Muon's update of a matrix is orthogonalised: its singular values are all about equal (Newton-Schulz
+    # is approximate), and scaled by muon_lr, not lr
+    sv = np.linalg.svd(np.asarray(updates["encoder"]["layer_0"]["ffn"]["wi"]["kernel"]), compute_uv=False)
+    assert sv.max() / sv.min() < 2.0 and 0.1 < sv.mean() < 1.0
+    # AdamW's side: the embedding is decayed (lr * wd * param on top of Adam's step), the norm scale not
+    zero = jax.tree.map(jnp.zeros_like, grads)
+    _, state = tx.update(zero, tx.init(params), params)
+    updates, _ = tx.update(zero, state, params)
+    np.testing.assert_allclose(np.asarray(updates["token_embed"]["embedding"]), -0.1 * 0.5 * 2.0, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(updates["ln"]["scale"]), 0.0)
+    with pytest.raises(ValueError, match="unknown optim.name"):
+        optim.make_optimizer(ml_collections.ConfigDict({**c.to_dict(), "name": "sgd"}), 10)
 
 
 def test_nonfinite_step_not_applied():
