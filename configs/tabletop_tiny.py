@@ -86,12 +86,21 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.optim.lr = 2e-3
     c.optim.schedule = "cosine"
     c.optim.warmup_frac = 0.03
+    # Muon on the hidden matrices (optim.muon_dimension_numbers: attention, FFN, image projection and
+    # ResNet convolutions; AdamW at optim.lr keeps embeddings, heads, norms and biases), at optax's
+    # default rate 0.02 (fifteenth session, BENCHMARKS.md). Per step it learns much faster: at 1950
+    # steps val 51.0% and test MT-VG 52.8%, against AdamW's 42.3-44.3% and 45.2-45.8% at 2200. But its
+    # steps cost ~1.3x here (Newton-Schulz on 45 small matrices every step), so the budget holds 1700:
+    # two seeds, val 49.0 / 46.7%, test 47.2 / 45.8%, 18 min 14 s warm. 0.04 failed early; 0.01 was
+    # the same as 0.02. --config.optim.name=adamw --config.train.total_steps=2200 gives AdamW back.
+    c.optim.name = "muon"
+    c.optim.muon_lr = 0.02
 
     # At 64 px, 2950 steps took 19 min 47 s alone on the fourth session's 2 cores; a 96 px step costs
-    # 1.6x as much, hence 1850 steps with the conv stem, and 2200 with the patchify stem's cheaper
-    # step (BENCHMARKS.md): 16-17 min wall with a warm compile cache, 22-23 min cold (about 4 min of
-    # compiling), on the fourteenth session's slower machine.
-    c.train.total_steps = 2200
+    # 1.6x as much, hence 1850 steps with the conv stem, 2200 with the patchify stem's cheaper step,
+    # and 1700 with Muon's dearer one (0.55-0.59 s against 0.42-0.45 s a step in whole runs;
+    # BENCHMARKS.md): 18 min 14 s with a warm compile cache, 23 min 46 s cold.
+    c.train.total_steps = 1700
     c.train.log_every = 25
     c.train.eval_every = 550
     # the whole val split (300 dialogues; the last batch padded): 128 dialogues were +-4 points and

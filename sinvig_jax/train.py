@@ -407,8 +407,15 @@ def check_resumable(saved: dict[str, Any], config: ml_collections.ConfigDict, wo
     Resuming restores the parameters into this config's model, so a changed `model` field (a width,
     a head, the image size) would either fail deep inside the checkpoint library or, for fields that
     leave the shapes alone, silently continue a different model. Fields present in only one of the
-    two (a config from an older version) are not compared. Other sections (steps, data, optimiser)
-    may change between runs, e.g. a longer schedule."""
+    two (a config from an older version) are not compared. Nor is another optimiser (`optim.name`):
+    its state has another structure. Other sections (steps, data, the optimiser's settings) may change
+    between runs, e.g. a longer schedule."""
+    name_then, name_now = saved.get("optim", {}).get("name"), config.optim.get("name")
+    if name_then is not None and name_then != name_now:
+        raise ValueError(f"workdir {workdir!r} holds a checkpoint (step {step}) trained with optim.name="
+                         f"{name_then!r}, whose state does not fit optim.name={name_now!r}; resume it with "
+                         f"--config.optim.name={name_then} or start a new --workdir (train.init_from= starts "
+                         f"from its weights with a fresh optimiser)")
     now = json.loads(config.model.to_json_best_effort())
     before = saved.get("model", {})
     diff = {k: (before[k], now[k]) for k in sorted(set(before) & set(now)) if before[k] != now[k]}

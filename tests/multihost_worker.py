@@ -3,9 +3,9 @@
   python tests/multihost_worker.py COORDINATOR NUM_PROCESSES PROCESS_ID
 
 Joins the cluster through train.initialize_multihost (gloo collectives on CPU), trains the test's tiny
-model for 3 steps data-parallel over every process's devices, each process feeding its own rows of the
-synthetic global batches (jax.make_array_from_process_local_data, as the trainer does), and prints the
-losses as one JSON line.
+model for 3 steps data-parallel over every process's devices (test_train.run_steps: each process feeds
+its own rows of the synthetic global batches through jax.make_array_from_process_local_data, as the
+trainer does), and prints the losses as one JSON line.
 """
 
 import json
@@ -23,26 +23,9 @@ def main() -> None:
     import jax
     import numpy as np
 
-    from sinvig_jax import optim
-    from sinvig_jax.models import build_model
-    from tests.test_train import synthetic_batches, tiny_config
+    from tests.test_train import run_steps, tiny_config
 
-    config = tiny_config(data=-1, fsdp=1)
-    mesh = train.make_mesh(config.mesh)
-    model = build_model(config.model)
-    tx, schedule = optim.make_optimizer(config.optim, config.train.total_steps)
-    init_fn = lambda r: train.init_state(model, tx, config, r)  # noqa: E731
-    shardings = train.state_shardings(jax.eval_shape(init_fn, jax.random.key(0)), mesh)
-    state = jax.jit(init_fn, out_shardings=shardings)(jax.random.key(0))
-    bsh = train.batch_sharding(mesh)
-    step = jax.jit(train.make_train_step(model, tx, schedule, config), in_shardings=(shardings, bsh),
-                   out_shardings=(shardings, None), donate_argnums=0)
-    losses = []
-    for b in synthetic_batches(3):
-        rows = len(b["image"]) // n
-        local = {k: v[pid * rows:(pid + 1) * rows] for k, v in b.items()}
-        state, m = step(state, {k: jax.make_array_from_process_local_data(bsh, v) for k, v in local.items()})
-        losses.append(float(m["loss"]))
+    losses, _ = run_steps(tiny_config(data=-1, fsdp=1))
     print(json.dumps({"process": jax.process_index(), "processes": jax.process_count(),
                       "devices": jax.device_count(), "losses": losses,
                       "finite": bool(np.isfinite(losses).all())}), flush=True)

@@ -1,6 +1,8 @@
 """Trainer: the same first steps on 1 device, data-parallel over 8 and FSDP over 8 (fake CPU devices);
 parameters really sharded under FSDP; optimiser details; non-finite loss handling."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -41,6 +43,9 @@ def synthetic_batches(n: int, bs: int = 8, seed: int = 0):
 
 
 def run_steps(config, n=3):
+    """n train steps on synthetic batches; with several processes (tests/multihost_worker.py) each feeds
+    its contiguous share of every batch's rows, as the trainer's hosts do. (losses, final state)."""
+    pid, nproc = jax.process_index(), jax.process_count()
     mesh = train.make_mesh(config.mesh)
     model = build_model(config.model)
     tx, schedule = optim.make_optimizer(config.optim, config.train.total_steps)
@@ -53,20 +58,26 @@ def run_steps(config, n=3):
                    out_shardings=(shardings, None), donate_argnums=0)
     losses = []
     for b in synthetic_batches(n):
-        state, m = step(state, {k: jax.make_array_from_process_local_data(bsh, v) for k, v in b.items()})
+        rows = len(b["image"]) // nproc
+        local = {k: v[pid * rows:(pid + 1) * rows] for k, v in b.items()}
+        state, m = step(state, {k: jax.make_array_from_process_local_data(bsh, v) for k, v in local.items()})
         losses.append(float(m["loss"]))
     return losses, state
 
 
-def test_data_parallel_and_fsdp_match_one_device():
-    # A 1-device mesh: restrict make_mesh to the first device.
-    c1 = tiny_config(data=1, fsdp=1)
+@functools.cache
+def one_device_losses() -> tuple[float, ...]:
+    """run_steps on a 1-device mesh (make_mesh restricted to the first device)."""
     orig = train.make_mesh
     train.make_mesh = lambda mc, devices=None: orig(mc, jax.devices()[:1])
     try:
-        base, _ = run_steps(c1)
+        return tuple(run_steps(tiny_config(data=1, fsdp=1))[0])
     finally:
         train.make_mesh = orig
+
+
+def test_data_parallel_and_fsdp_match_one_device():
+    base = list(one_device_losses())
     dp, _ = run_steps(tiny_config(data=-1, fsdp=1))
     fsdp, state = run_steps(tiny_config(data=1, fsdp=-1))
     assert base[0] > base[-1]  # it learns something on repeated random data: loss moves
@@ -86,7 +97,7 @@ def test_data_parallel_and_fsdp_match_one_device():
 
 
 def test_two_processes_match_one_device():
-    """Multi-host for real: two processes (2 CPU devices each) joined by jax.distributed with gloo
+    """Multi-host for real: two processes (1 CPU device each) joined by jax.distributed with gloo
     collectives, each feeding its half of every batch, take the same 3 steps as one device."""
     import json
     import os
@@ -94,18 +105,12 @@ def test_two_processes_match_one_device():
     import subprocess
     import sys
 
-    c1 = tiny_config(data=1, fsdp=1)
-    orig = train.make_mesh
-    train.make_mesh = lambda mc, devices=None: orig(mc, jax.devices()[:1])
-    try:
-        base, _ = run_steps(c1)
-    finally:
-        train.make_mesh = orig
+    base = list(one_device_losses())
     with socket.socket() as s:
         s.bind(("localhost", 0))
         port = s.getsockname()[1]
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0",
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1 --xla_backend_optimization_level=0",
            "JAX_PLATFORMS": "cpu"}
     procs = [subprocess.Popen([sys.executable, os.path.join(root, "tests", "multihost_worker.py"),
                                f"localhost:{port}", "2", str(i)], cwd=root, env=env, text=True,
@@ -122,7 +127,7 @@ def test_two_processes_match_one_device():
         outs.append(json.loads(out.strip().splitlines()[-1]))
     assert sorted(o["process"] for o in outs) == [0, 1]
     for o in outs:
-        assert o["processes"] == 2 and o["devices"] == 4 and o["finite"]
+        assert o["processes"] == 2 and o["devices"] == 2 and o["finite"]
         np.testing.assert_allclose(o["losses"], base, rtol=1e-4)
 
 

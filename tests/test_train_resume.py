@@ -77,6 +77,18 @@ def test_resume_with_another_model_config_is_refused(runs):
     assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == before  # nothing written or removed
 
 
+def test_resume_with_another_optimiser_is_refused(runs):
+    cfg, _, part, _ = runs
+    assert cfg.optim.name == "muon"  # tabletop_tiny's
+    other = cfg.copy_and_resolve_references()
+    other.optim.name = "adamw"
+    before = sorted(os.listdir(os.path.join(part, "checkpoints")))
+    with pytest.raises(ValueError, match=r"trained with optim.name='muon', whose state does not fit "
+                                         r"optim.name='adamw'; resume it with --config.optim.name=muon"):
+        train.train(other, part)
+    assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == before
+
+
 def test_resume_matches_uninterrupted_with_length_buckets_and_region_heads(tiny_world, tmp_path_factory):
     cfg = tiny_train_config(tiny_world, total_steps=8, log_every=1, ckpt_every=4, eval_every=0)
     # windows of 3 batches: the step-4 checkpoint is one batch into the second window
