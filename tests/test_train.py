@@ -110,8 +110,9 @@ def test_two_processes_match_one_device():
         s.bind(("localhost", 0))
         port = s.getsockname()[1]
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1 --xla_backend_optimization_level=0",
-           "JAX_PLATFORMS": "cpu"}
+    from tests.conftest import _xla_flags
+
+    env = {**os.environ, "XLA_FLAGS": _xla_flags("--xla_force_host_platform_device_count=1"), "JAX_PLATFORMS": "cpu"}
     procs = [subprocess.Popen([sys.executable, os.path.join(root, "tests", "multihost_worker.py"),
                                f"localhost:{port}", "2", str(i)], cwd=root, env=env, text=True,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE) for i in range(2)]
