@@ -7,7 +7,8 @@
 step, and their timed steps interleave (arm 1, arm 2, ..., arm 1, ...), so a machine whose speed drifts
 (a shared VM) slows every arm alike; the table then compares like with like.
 
-MFU = (model FLOPs per step from XLA's cost analysis of the compiled train step) / step time, divided by
+MFU = (model FLOPs per step from XLA's cost analysis of the compiled train step, per device times the
+arm's devices) / step time, divided by
 the peak measured in the same run: the best of several f32 matmuls (n x n @ n x n, jitted, timed after
 warm-up; FLOPs = 2 n^3) on the same devices. Synthetic batches of the config's shapes (no input pipeline).
 """
@@ -15,6 +16,7 @@ warm-up; FLOPs = 2 n^3) on the same devices. Synthetic batches of the config's s
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import time
@@ -73,9 +75,18 @@ def build_arm(config, bs: int, enc_len: int, dec_len: int) -> dict:
     m = config.model
     model = build_model(m)
     tx, schedule = optim.make_optimizer(config.optim, 1000)
-    state = train.init_state(model, tx, config, jax.random.key(0))
-    step = jax.jit(train.make_train_step(model, tx, schedule, config), donate_argnums=0)
-    batch = synthetic_batch(m, bs, enc_len, dec_len)
+    # the arm's mesh (config.mesh) over the first data x fsdp devices (all of them for a -1 axis), so
+    # arms with another device count compare in one process (e.g. --vs "mesh.data=1" beside 2 devices)
+    data, fsdp = int(config.mesh.data), int(config.mesh.fsdp)
+    n = data * fsdp if data > 0 and fsdp > 0 else jax.device_count()
+    mesh = train.make_mesh(config.mesh, jax.devices()[:n])
+    init_fn = functools.partial(train.init_state, model, tx, config)
+    shardings = train.state_shardings(jax.eval_shape(init_fn, jax.random.key(0)), mesh)
+    state = jax.jit(init_fn, out_shardings=shardings)(jax.random.key(0))
+    bsharding = train.batch_sharding(mesh)
+    step = jax.jit(train.make_train_step(model, tx, schedule, config), in_shardings=(shardings, bsharding),
+                   out_shardings=(shardings, None), donate_argnums=0)
+    batch = jax.device_put(synthetic_batch(m, bs, enc_len, dec_len), bsharding)
     t = time.perf_counter()
     compiled = step.lower(state, batch).compile()
     compile_s = time.perf_counter() - t
@@ -83,8 +94,8 @@ def build_arm(config, bs: int, enc_len: int, dec_len: int) -> dict:
     cost = cost[0] if isinstance(cost, list) else cost
     state, metrics = compiled(state, batch)  # warm-up
     jax.block_until_ready(metrics["loss"])
-    return {"step": compiled, "state": state, "batch": batch, "compile_s": compile_s,
-            "flops": float(cost.get("flops", float("nan"))), "times": [], "loss": float(metrics["loss"])}
+    return {"step": compiled, "state": state, "batch": batch, "compile_s": compile_s, "devices": mesh.size,
+            "flops": float(cost.get("flops", float("nan"))) * mesh.size, "times": [], "loss": float(metrics["loss"])}
 
 
 def main(argv=None) -> int:
@@ -126,7 +137,7 @@ def main(argv=None) -> int:
         step_s = float(np.median(arm["times"]))
         achieved = arm["flops"] / step_s
         bs = arm["batch"]["image"].shape[0]
-        print(f"| {name} | {jax.devices()[0].device_kind} x{jax.device_count()} | {bs} | "
+        print(f"| {name} | {jax.devices()[0].device_kind} x{arm['devices']} | {bs} | "
               f"{arm['batch']['enc_tokens'].shape[1]} / {arm['batch']['dec_inputs'].shape[1]} | "
               f"{step_s * 1e3:.1f} | {bs / step_s:.0f} | {arm['compile_s']:.1f} | {arm['flops'] / bs / 1e9:.3f} | "
               f"{achieved / 1e9:.1f} | {peak / 1e9:.1f} (n={n}) | {100 * achieved / peak:.1f}% | {arm['loss']:.6f} |")

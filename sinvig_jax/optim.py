@@ -8,6 +8,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 import optax
 from optax.contrib import MuonDimensionNumbers
 
@@ -17,19 +18,44 @@ from optax.contrib import MuonDimensionNumbers
 NO_DECAY_NAMES = ("bias", "scale", "head_scale")
 
 
-def learning_rate_schedule(c: ml_collections.ConfigDict, total_steps: int) -> optax.Schedule:
-    warmup = max(1, int(round(c.warmup_frac * total_steps)))
-    decay_steps = max(1, total_steps - warmup)
-    end = c.lr * c.end_lr_frac
-    if c.schedule == "cosine":
-        decay = optax.cosine_decay_schedule(c.lr, decay_steps, alpha=c.end_lr_frac)
-    elif c.schedule == "polynomial":  # fairseq's polynomial_decay with power 1 (linear), as OFA/TiO
-        decay = optax.polynomial_schedule(c.lr, end, power=1.0, transition_steps=decay_steps)
-    elif c.schedule == "constant":
-        decay = optax.constant_schedule(c.lr)
-    else:
+# The schedule's numbers. The trainer passes them into its jitted step as arrays (`hparams`), so the
+# compiled step does not depend on them: a sweep over the rate or the length of a run reuses the
+# programs of the persistent compilation cache instead of compiling every batch width again.
+HPARAMS = ("lr", "muon_lr", "warmup_frac", "end_lr_frac", "total_steps")
+
+
+def hparams(c: ml_collections.ConfigDict, total_steps: int) -> dict[str, np.ndarray]:
+    """The `HPARAMS` values of `config.optim` and the run's length, as float32 / int32 scalars."""
+    return {"lr": np.float32(c.lr), "muon_lr": np.float32(c.get("muon_lr", c.lr)),
+            "warmup_frac": np.float32(c.warmup_frac), "end_lr_frac": np.float32(c.end_lr_frac),
+            "total_steps": np.int32(total_steps)}
+
+
+def learning_rate_schedule(c: ml_collections.ConfigDict, total_steps: int, hp: dict[str, Any] | None = None
+                           ) -> optax.Schedule:
+    """Linear warmup over round(warmup_frac * total_steps) steps (at least 1), then `c.schedule` down to
+    lr * end_lr_frac at total_steps: optax's linear_schedule joined with its cosine_decay_schedule /
+    polynomial_schedule (power 1) / constant_schedule, written in jnp so that the numbers may be traced
+    values (`hp`, from `hparams`; None: c's and total_steps as constants)."""
+    if c.schedule not in ("cosine", "polynomial", "constant"):
         raise ValueError(f"unknown optim.schedule {c.schedule!r} (cosine | polynomial | constant)")
-    return optax.join_schedules([optax.linear_schedule(0.0, c.lr, warmup), decay], [warmup])
+    hp = hparams(c, total_steps) if hp is None else hp
+    lr, alpha = hp["lr"], hp["end_lr_frac"]
+    warmup = jnp.maximum(1, jnp.round(hp["warmup_frac"] * hp["total_steps"]))
+    decay_steps = jnp.maximum(1, hp["total_steps"] - warmup)
+
+    def schedule(step):
+        step = jnp.asarray(step, jnp.float32)
+        t = jnp.clip(step - warmup, 0, decay_steps) / decay_steps  # 0 -> 1 over the decay
+        if c.schedule == "cosine":  # fairseq's polynomial_decay with power 1 (linear) is OFA/TiO's
+            decayed = lr * ((1 - alpha) * 0.5 * (1 + jnp.cos(jnp.pi * t)) + alpha)
+        elif c.schedule == "polynomial":
+            decayed = (lr - lr * alpha) * (1 - t) + lr * alpha
+        else:
+            decayed = lr * jnp.ones_like(t)
+        return jnp.where(step < warmup, lr * jnp.clip(step, 0, warmup) / warmup, decayed)
+
+    return schedule
 
 
 def decay_mask(params: Any) -> Any:
@@ -98,10 +124,12 @@ def decoupled_weight_decay(schedule: optax.Schedule, weight_decay: float, mask: 
     return optax.GradientTransformation(init, update)
 
 
-def make_optimizer(c: ml_collections.ConfigDict, total_steps: int) -> tuple[optax.GradientTransformation,
-                                                                            optax.Schedule]:
+def make_optimizer(c: ml_collections.ConfigDict, total_steps: int, hp: dict[str, Any] | None = None
+                   ) -> tuple[optax.GradientTransformation, optax.Schedule]:
     """(optimizer, lr schedule). 'adam' and 'adamw' both use decoupled weight decay (as fairseq's
-    Adam with --weight-decay, which OFA/TiO trained with).
+    Adam with --weight-decay, which OFA/TiO trained with). `hp` (`hparams`, maybe traced) gives the
+    rates and the schedule's numbers; None takes c's. The optimiser state's structure does not depend
+    on them.
 
     'muon': optax.contrib.muon (Nesterov momentum `muon_beta`, its update orthogonalised by
     Newton-Schulz) on the matrices of `muon_dimension_numbers`, at a peak rate of `muon_lr` on the same
@@ -109,10 +137,11 @@ def make_optimizer(c: ml_collections.ConfigDict, total_steps: int) -> tuple[opta
     The returned schedule is AdamW's (the one logged as `lr`)."""
     if c.name not in ("adam", "adamw", "muon"):
         raise ValueError(f"unknown optim.name {c.name!r} (adam | adamw | muon)")
-    schedule = learning_rate_schedule(c, total_steps)
+    hp = hparams(c, total_steps) if hp is None else hp
+    schedule = learning_rate_schedule(c, total_steps, hp)
     clip = optax.clip_by_global_norm(c.clip_norm) if c.clip_norm > 0 else optax.identity()
     if c.name == "muon":
-        ratio = float(c.muon_lr) / float(c.lr)
+        ratio = hp["muon_lr"] / hp["lr"]
         muon = optax.contrib.muon(
             lambda step: schedule(step) * ratio, beta=c.muon_beta, weight_decay=c.muon_weight_decay,
             weight_decay_mask=decay_mask, adam_learning_rate=schedule, adam_b1=c.b1, adam_b2=c.b2,

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+import optax
 import pytest
 from jax.sharding import NamedSharding
 
@@ -150,6 +151,40 @@ def test_enable_compile_cache_keeps_one_already_in_use(tmp_path):
         compilation_cache.reset_cache()
 
 
+def test_step_compiler_compiles_every_width_ahead_in_threads():
+    calls = []
+
+    def step(state, batch):
+        calls.append((batch["enc_tokens"].shape, batch["dec_inputs"].shape))  # at trace time only
+        return state + batch["enc_tokens"].sum() * 2 + batch["dec_inputs"].sum(), batch["dec_targets"].sum()
+
+    jitted = jax.jit(step)
+    spec = {"enc_tokens": jax.ShapeDtypeStruct((2, 4), jnp.int32),
+            "dec_inputs": jax.ShapeDtypeStruct((2, 3), jnp.int32),
+            "dec_targets": jax.ShapeDtypeStruct((2, 3), jnp.int32),
+            "image": jax.ShapeDtypeStruct((2, 5), jnp.float32)}
+    state = jax.ShapeDtypeStruct((), jnp.int32)
+    widths = ((4, 3), (8, 3), (8, 6))
+    compiler = train.StepCompiler(jitted, state, spec, widths, first=(8, 6), workers=2)
+    try:
+        assert compiler.spec((8, 6))["enc_tokens"].shape == (2, 8) and compiler.spec((8, 6))["image"].shape == (2, 5)
+        for enc, dec in (*widths, (16, 3)):  # (16, 3) is none of the widths: compiled when asked for
+            batch = {"enc_tokens": np.ones((2, enc), np.int32), "dec_inputs": np.ones((2, dec), np.int32),
+                     "dec_targets": np.ones((2, dec), np.int32), "image": np.zeros((2, 5), np.float32)}
+            out, tsum = compiler.get((enc, dec))(jnp.int32(1), batch)
+            assert int(out) == 1 + 2 * 2 * enc + 2 * dec and int(tsum) == 2 * dec
+        assert sorted(calls) == sorted(((2, e), (2, d)) for e, d in (*widths, (16, 3)))  # each traced once
+        assert set(compiler.seconds) == {*widths, (16, 3)}
+        with pytest.raises(TypeError):  # a batch of another width than asked for is refused, not run
+            compiler.get((4, 3))(jnp.int32(1), {**batch, "enc_tokens": np.ones((2, 5), np.int32)})
+    finally:
+        compiler.close()
+    lazy = train.StepCompiler(jitted, state, spec, widths, first=(4, 3), workers=0)
+    assert not lazy.seconds  # nothing compiled before it is asked for
+    lazy.get((4, 3))
+    assert set(lazy.seconds) == {(4, 3)}
+
+
 def test_mesh_errors():
     with pytest.raises(ValueError, match="does not match"):
         train.make_mesh(ml_collections.ConfigDict({"data": 3, "fsdp": 1}))
@@ -170,6 +205,50 @@ def test_weight_decay_mask_and_schedule():
     s = optim.learning_rate_schedule(c, 100)
     assert float(s(0)) == 0.0 and abs(float(s(10)) - 1.0) < 1e-6 and abs(float(s(55)) - 0.5) < 1e-6
     assert float(s(100)) < 1e-6
+
+
+def test_schedule_is_optaxs_and_takes_traced_numbers():
+    c = common.base_config().optim
+    c.lr, c.warmup_frac, c.end_lr_frac = 2e-3, 0.03, 0.1
+    for kind in ("cosine", "polynomial", "constant"):
+        c.schedule = kind
+        warmup = max(1, round(0.03 * 1700))
+        decay = {"cosine": optax.cosine_decay_schedule(2e-3, 1700 - warmup, alpha=0.1),
+                 "polynomial": optax.polynomial_schedule(2e-3, 2e-4, power=1.0, transition_steps=1700 - warmup),
+                 "constant": optax.constant_schedule(2e-3)}[kind]
+        ref = optax.join_schedules([optax.linear_schedule(0.0, 2e-3, warmup), decay], [warmup])
+        s = optim.learning_rate_schedule(c, 1700)
+        traced = jax.jit(lambda step, hp: optim.learning_rate_schedule(c, 0, hp)(step))
+        for step in (0, 1, 25, 50, 51, 52, 400, 1699, 1700, 2000):
+            np.testing.assert_allclose(float(s(step)), float(ref(step)), rtol=1e-5, atol=1e-9)
+            np.testing.assert_allclose(float(traced(step, optim.hparams(c, 1700))), float(ref(step)),
+                                       rtol=1e-5, atol=1e-9)
+
+
+def test_one_compiled_step_for_every_rate_and_length():
+    """With optim.hparams as arguments the lowered step is the same program for another rate, Muon rate,
+    warmup or length (the trainer's compiles are shared by a sweep's arms), and gives the losses of the
+    step with those numbers as constants."""
+    texts, results = [], []
+    for lr, muon_lr, warmup, total in ((1e-2, 0.02, 0.0, 10), (3e-3, 0.05, 0.2, 40)):
+        config = tiny_config(data=1, fsdp=1)
+        config.optim.update(name="muon", lr=lr, muon_lr=muon_lr, warmup_frac=warmup)
+        model = build_model(config.model)
+        tx, schedule = optim.make_optimizer(config.optim, total)
+        state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))  # noqa: B023
+        fn = train.make_train_step(model, tx, schedule, config)
+        hp = optim.hparams(config.optim, total)
+        batches = list(synthetic_batches(3))
+        texts.append(jax.jit(fn).lower(state, batches[0], hp).as_text())
+        traced, const = state, state
+        for k, b in enumerate(batches):
+            traced, m_traced = jax.jit(fn)(traced, b, hp)
+            const, m_const = jax.jit(fn)(const, b)
+            np.testing.assert_allclose(float(m_traced["loss"]), float(m_const["loss"]), rtol=1e-5)
+            np.testing.assert_allclose(float(m_traced["lr"]), float(schedule(k)), rtol=1e-6)
+        results.append(float(m_traced["loss"]))
+    assert texts[0] == texts[1]
+    assert results[0] != results[1]
 
 
 def test_muon_matrices_and_masked_decay():
