@@ -69,9 +69,6 @@ def base_config() -> ml_collections.ConfigDict:
     # JAX's persistent compilation cache (a directory; "" = off): resumed runs and later rounds with the
     # same shapes skip recompiling (train.enable_compile_cache)
     c.train.compile_cache = ""
-    # threads that compile the train step for every batch width from the start, overlapping the steps
-    # (train.StepCompiler); 0 = each width compiles when its first batch comes, stalling the loop
-    c.train.compile_workers = 2
     c.train.keep_ckpts = 3
     c.train.best_metric = "val/guesser_success"
     c.train.init_from = ""  # a checkpoint (workdir or step dir) whose params start a fresh run (train.warm_start)

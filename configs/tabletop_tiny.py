@@ -125,5 +125,4 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.data.bucket_window = 0  # one batch shape: one compile
         c.data.batch_shapes = ()  # (those of the full config's buckets)
         c.train.compile_cache = ""  # tests and quick checks leave no cache behind
-        c.train.compile_workers = 0  # compile only the widths a few steps meet, when they come
     return c

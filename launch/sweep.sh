@@ -2,6 +2,8 @@
 # Ablation sweep by config overrides only (no code changes): one workdir per setting.
 #   bash launch/sweep.sh optim.lr 3e-4 1e-3 3e-3
 #   bash launch/sweep.sh data.tasks.caption 0 0.25     (weight 0 switches a task off)
+# Arms over the rates and the schedule's numbers (optim.lr, muon_lr, warmup_frac, end_lr_frac,
+# train.total_steps) run the same compiled programs: with train.compile_cache on, only the first arm compiles.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 KEY=${1:?usage: launch/sweep.sh CONFIG_KEY VALUE...}

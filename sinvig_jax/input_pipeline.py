@@ -865,18 +865,6 @@ def batch_shapes(config) -> tuple[tuple[int, int], ...] | None:
     return tuple(sorted(out | {(enc_sizes[-1], dec_sizes[-1])}))
 
 
-def train_batch_widths(config) -> tuple[tuple[int, int], ...]:
-    """Every (encoder, decoder) text width a training batch of `config` can have: the allowed
-    `batch_shapes`, else every pair of the bucket sizes, else (bucketing off) the model's maximal pair.
-    The trainer compiles one program per width (train.StepCompiler)."""
-    buckets = length_buckets(config)
-    if buckets is None:
-        _, max_enc, max_dec = _shapes(config)
-        return ((max_enc, max_dec),)
-    _, enc_sizes, dec_sizes = buckets
-    return batch_shapes(config) or tuple((e, d) for e in enc_sizes for d in dec_sizes)
-
-
 def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int | None = None,
                         process_count: int | None = None) -> TrainIterator:
     """Infinite iterator of this process's training batches (leading dim batch_size // process_count).

@@ -445,69 +445,6 @@ def enable_compile_cache(path: str) -> str:
     return path
 
 
-class StepCompiler:
-    """The train step compiled for every batch width the input pipeline can produce, ahead of use.
-
-    Length-bucketed batches come in several (encoder, decoder) text widths, one compiled program
-    each. Compiled lazily by `jax.jit`, each new width stalls the loop for its whole compile (25-50 s
-    per width at tabletop_tiny on 2 cores, 6 widths). Here `workers` threads lower and compile them
-    all from the start (`jitted.lower(...).compile()`; through the persistent cache when it is on),
-    the width of the first batch first, while the loop trains on the widths already compiled: XLA
-    compiles outside the GIL, so the compiles overlap each other and the steps. Lowering (Python
-    tracing) is serialised by a lock. `get` returns a width's executable, waiting for it if need be.
-    workers=0 compiles each width in the calling thread at its first use (as jit would)."""
-
-    def __init__(self, jitted, state_spec: Any, batch_spec: dict[str, jax.ShapeDtypeStruct],
-                 widths: tuple[tuple[int, int], ...], first: tuple[int, int], workers: int, extra: tuple = ()):
-        import concurrent.futures
-        import threading
-
-        # the step is called as step(state, batch, *extra)
-        self._jitted, self._state_spec, self._batch_spec, self._extra = jitted, state_spec, batch_spec, extra
-        self._lock = threading.Lock()
-        self.seconds: dict[tuple[int, int], float] = {}  # each width's lowering + compile, in its thread
-        self._futures: dict[tuple[int, int], Any] = {}
-        self.widths = tuple(widths)
-        self._pool = concurrent.futures.ThreadPoolExecutor(workers, "compile") if workers > 0 else None
-        if self._pool is not None:
-            for w in (first, *(w for w in widths if w != first)):
-                self._futures[w] = self._pool.submit(self._compile, w)
-
-    def spec(self, widths: tuple[int, int]) -> dict[str, jax.ShapeDtypeStruct]:
-        enc, dec = widths
-        out = {}
-        for k, s in self._batch_spec.items():
-            shape = {"enc_tokens": (s.shape[0], enc), "dec_inputs": (s.shape[0], dec),
-                     "dec_targets": (s.shape[0], dec)}.get(k, s.shape)
-            out[k] = jax.ShapeDtypeStruct(shape, s.dtype, sharding=s.sharding)
-        return out
-
-    def _compile(self, widths: tuple[int, int]):
-        t0 = time.perf_counter()
-        with self._lock:
-            lowered = self._jitted.lower(self._state_spec, self.spec(widths), *self._extra)
-        compiled = lowered.compile()
-        self.seconds[widths] = time.perf_counter() - t0
-        return compiled
-
-    def get(self, widths: tuple[int, int]):
-        """The executable for a batch of these text widths (compiled now if no thread has it)."""
-        if widths not in self._futures:
-            import concurrent.futures
-
-            f = concurrent.futures.Future()
-            try:
-                f.set_result(self._compile(widths))
-            except BaseException as e:  # noqa: BLE001 -- kept for result() to raise in this thread
-                f.set_exception(e)
-            self._futures[widths] = f
-        return self._futures[widths].result()
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-
-
 def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | None = None) -> dict[str, Any]:
     """Trains (or resumes) in `workdir`; returns the final metrics. `stop_after` ends early at that step
     (tests use it to simulate an interrupted run). Called from a script, keep the call under
@@ -599,35 +536,23 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                dynamic_ncols=True, mininterval=2.0)
     last: dict[str, Any] = {}
     t_log, n_log = time.perf_counter(), 0
-    # Length-bucketed batches (data.length_buckets) vary in text width: one compiled step per
-    # (encoder, decoder) width, compiled ahead by `compiler` (StepCompiler). Each width's first step is
-    # timed on its own (any wait for its compile + the step): added to compile_s, the seconds the loop
-    # waited on compiles, and kept out of step_time_s / examples_per_s.
+    # Length-bucketed batches (data.length_buckets) vary in text width: jit compiles once per
+    # (encoder, decoder) width. Each first step of a width is timed on its own (compile + one step),
+    # added to compile_s and kept out of step_time_s / examples_per_s.
     compiled: dict[tuple[int, int], float] = {}
     compile_s = None
     global_bs = config.data.batch_size
-    widths_of = lambda b: (b["enc_tokens"].shape[1], b["dec_inputs"].shape[1])  # noqa: E731
-    compiler = None
     try:
-        if start < end:  # every batch width's program, compiled in background threads from the first batch on
-            first_local = next(train_iter)
-            batch_spec = {k: jax.ShapeDtypeStruct((global_bs, *v.shape[1:]), v.dtype, sharding=bsharding)
-                          for k, v in first_local.items() if k in batch_keys}
-            state_spec = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
-                                      abstract, shardings)
-            compiler = StepCompiler(train_step, state_spec, batch_spec, input_pipeline.train_batch_widths(config),
-                                    widths_of(first_local), int(config.train.get("compile_workers", 0) or 0),
-                                    extra=(hp,))
         for step in range(start + 1, end + 1):
-            local = first_local if step == start + 1 else next(train_iter)
+            local = next(train_iter)
             batch = {k: jax.make_array_from_process_local_data(bsharding, v) for k, v in local.items()
                      if k in batch_keys}
-            widths = widths_of(local)
+            widths = (local["enc_tokens"].shape[1], local["dec_inputs"].shape[1])
             new_shape = widths not in compiled
             if new_shape and compiled:
                 jax.block_until_ready(state)  # the steps already queued count as training time
             t0 = time.perf_counter()
-            state, metrics = compiler.get(widths)(state, batch, hp)
+            state, metrics = train_step(state, batch, hp)
             if new_shape:
                 jax.block_until_ready(metrics["loss"])
                 compiled[widths] = dt = time.perf_counter() - t0
@@ -637,9 +562,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                     t_log, n_log = time.perf_counter(), 0
                 else:
                     t_log += dt
-                log.info("step %d: text widths %s: %.1f s waiting for the compile and the first step (its "
-                         "lowering + compile: %.1f s; %d of %d widths)", step, widths, dt,
-                         compiler.seconds.get(widths, float("nan")), len(compiled), len(compiler.widths))
+                    log.info("step %d: compiled the train step for text widths %s in %.1f s (%d shapes)",
+                             step, widths, dt, len(compiled))
             else:
                 n_log += 1
             bar.update(1)
@@ -675,8 +599,6 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                 ckpt.save(step, state.as_dict(), train_iter.get_state(), config, metrics=eval_metrics)
     finally:
         bar.close()
-        if compiler is not None:
-            compiler.close()
         train_iter.close()  # stops grain's worker processes and frees their shared-memory batches
         ckpt.close()
         writer.close()

@@ -450,14 +450,8 @@ def test_batch_shapes_pad_rare_pairs_into_the_listed_ones(tokenizer, tmp_path):
         assert b["dec_targets"].shape[1] == b["dec_mask"].shape[1] == dec_w
         assert _examples([b]) == _examples([f])  # the same rows, only padded wider
     shapes = {(b["enc_tokens"].shape[1], b["dec_inputs"].shape[1]) for b in got}
-    assert shapes <= set(allowed) == set(ip.train_batch_widths(cfg))  # what the trainer compiles
-    free_shapes = {(b["enc_tokens"].shape[1], b["dec_inputs"].shape[1]) for b in free}
-    assert len(free_shapes) > len(shapes)
-    cfg.data.batch_shapes = ()
-    assert free_shapes <= set(ip.train_batch_widths(cfg)) == {(e, d) for e in enc_sizes for d in dec_sizes}
-    cfg.data.bucket_window = 0  # bucketing off: every batch at the model's maximum
-    assert ip.train_batch_widths(cfg) == ((L, T),)
-    cfg.data.bucket_window = _bucketed(tmp_path).data.bucket_window
+    assert shapes <= set(allowed)
+    assert len({(b["enc_tokens"].shape[1], b["dec_inputs"].shape[1]) for b in free}) > len(shapes)
     for bad in [((40, 8),), ((32, 16),), ((32,),)]:
         cfg.data.batch_shapes = bad
         with pytest.raises(ValueError, match="data.batch_shapes: .* not an .encoder, decoder. pair"):

@@ -151,40 +151,6 @@ def test_enable_compile_cache_keeps_one_already_in_use(tmp_path):
         compilation_cache.reset_cache()
 
 
-def test_step_compiler_compiles_every_width_ahead_in_threads():
-    calls = []
-
-    def step(state, batch):
-        calls.append((batch["enc_tokens"].shape, batch["dec_inputs"].shape))  # at trace time only
-        return state + batch["enc_tokens"].sum() * 2 + batch["dec_inputs"].sum(), batch["dec_targets"].sum()
-
-    jitted = jax.jit(step)
-    spec = {"enc_tokens": jax.ShapeDtypeStruct((2, 4), jnp.int32),
-            "dec_inputs": jax.ShapeDtypeStruct((2, 3), jnp.int32),
-            "dec_targets": jax.ShapeDtypeStruct((2, 3), jnp.int32),
-            "image": jax.ShapeDtypeStruct((2, 5), jnp.float32)}
-    state = jax.ShapeDtypeStruct((), jnp.int32)
-    widths = ((4, 3), (8, 3), (8, 6))
-    compiler = train.StepCompiler(jitted, state, spec, widths, first=(8, 6), workers=2)
-    try:
-        assert compiler.spec((8, 6))["enc_tokens"].shape == (2, 8) and compiler.spec((8, 6))["image"].shape == (2, 5)
-        for enc, dec in (*widths, (16, 3)):  # (16, 3) is none of the widths: compiled when asked for
-            batch = {"enc_tokens": np.ones((2, enc), np.int32), "dec_inputs": np.ones((2, dec), np.int32),
-                     "dec_targets": np.ones((2, dec), np.int32), "image": np.zeros((2, 5), np.float32)}
-            out, tsum = compiler.get((enc, dec))(jnp.int32(1), batch)
-            assert int(out) == 1 + 2 * 2 * enc + 2 * dec and int(tsum) == 2 * dec
-        assert sorted(calls) == sorted(((2, e), (2, d)) for e, d in (*widths, (16, 3)))  # each traced once
-        assert set(compiler.seconds) == {*widths, (16, 3)}
-        with pytest.raises(TypeError):  # a batch of another width than asked for is refused, not run
-            compiler.get((4, 3))(jnp.int32(1), {**batch, "enc_tokens": np.ones((2, 5), np.int32)})
-    finally:
-        compiler.close()
-    lazy = train.StepCompiler(jitted, state, spec, widths, first=(4, 3), workers=0)
-    assert not lazy.seconds  # nothing compiled before it is asked for
-    lazy.get((4, 3))
-    assert set(lazy.seconds) == {(4, 3)}
-
-
 def test_mesh_errors():
     with pytest.raises(ValueError, match="does not match"):
         train.make_mesh(ml_collections.ConfigDict({"data": 3, "fsdp": 1}))
