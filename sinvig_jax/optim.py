@@ -47,9 +47,9 @@ def learning_rate_schedule(c: ml_collections.ConfigDict, total_steps: int, hp: d
     def schedule(step):
         step = jnp.asarray(step, jnp.float32)
         t = jnp.clip(step - warmup, 0, decay_steps) / decay_steps  # 0 -> 1 over the decay
-        if c.schedule == "cosine":  # fairseq's polynomial_decay with power 1 (linear) is OFA/TiO's
+        if c.schedule == "cosine":
             decayed = lr * ((1 - alpha) * 0.5 * (1 + jnp.cos(jnp.pi * t)) + alpha)
-        elif c.schedule == "polynomial":
+        elif c.schedule == "polynomial":  # fairseq's polynomial_decay with power 1 (linear), as OFA/TiO
             decayed = (lr - lr * alpha) * (1 - t) + lr * alpha
         else:
             decayed = lr * jnp.ones_like(t)
