@@ -24,6 +24,8 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from sinvig_jax import config_lib, optim, train
 from sinvig_jax.input_pipeline import REGION_WORDS, image_grid
@@ -83,18 +85,20 @@ def build_arm(config, bs: int, enc_len: int, dec_len: int) -> dict:
     init_fn = functools.partial(train.init_state, model, tx, config)
     shardings = train.state_shardings(jax.eval_shape(init_fn, jax.random.key(0)), mesh)
     state = jax.jit(init_fn, out_shardings=shardings)(jax.random.key(0))
-    bsharding = train.batch_sharding(mesh)
-    step = jax.jit(train.make_train_step(model, tx, schedule, config), in_shardings=(shardings, bsharding),
-                   out_shardings=(shardings, None), donate_argnums=0)
+    bsharding, replicated = train.batch_sharding(mesh), NamedSharding(mesh, P())
+    # the trainer's program: the schedule's numbers are inputs of the step (optim.hparams)
+    hp = jax.device_put(optim.hparams(config.optim, 1000), replicated)
+    step = jax.jit(train.make_train_step(model, tx, schedule, config),
+                   in_shardings=(shardings, bsharding, replicated), out_shardings=(shardings, None), donate_argnums=0)
     batch = jax.device_put(synthetic_batch(m, bs, enc_len, dec_len), bsharding)
     t = time.perf_counter()
-    compiled = step.lower(state, batch).compile()
+    compiled = step.lower(state, batch, hp).compile()
     compile_s = time.perf_counter() - t
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
-    state, metrics = compiled(state, batch)  # warm-up
+    state, metrics = compiled(state, batch, hp)  # warm-up
     jax.block_until_ready(metrics["loss"])
-    return {"step": compiled, "state": state, "batch": batch, "compile_s": compile_s, "devices": mesh.size,
+    return {"step": compiled, "state": state, "batch": batch, "compile_s": compile_s, "devices": mesh.size, "hp": hp,
             "flops": float(cost.get("flops", float("nan"))) * mesh.size, "times": [], "loss": float(metrics["loss"])}
 
 
@@ -126,7 +130,7 @@ def main(argv=None) -> int:
     for _ in range(a.steps):
         for arm in built.values():
             t = time.perf_counter()
-            arm["state"], metrics = arm["step"](arm["state"], arm["batch"])
+            arm["state"], metrics = arm["step"](arm["state"], arm["batch"], arm["hp"])
             jax.block_until_ready(metrics["loss"])
             arm["times"].append(time.perf_counter() - t)
     peak, n = matmul_peak()

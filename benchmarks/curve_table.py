@@ -4,7 +4,8 @@
   python benchmarks/curve_table.py workdirs/tabletop_r0 --mean_from 1500 --keys train/region_target_acc
 
 With --mean_from STEP: instead of the table, the mean of each --keys metric over the logged steps >= STEP
-and the median logged examples/s of the whole run. The pointer and candidate metrics count only the
+and the median logged examples/s of the whole run, and the seconds the run waited on compiles
+(`compile_s`, first steps included). The pointer and candidate metrics count only the
 logged batches that measured them: the trainer leaves them out of a batch without such labels, and
 metrics files written before it did (ninth session) show those batches as a loss of exactly 0, which
 is skipped here.
@@ -40,6 +41,9 @@ def main() -> int:
                   if vals else f"{key}: not logged at steps >= {a.mean_from}")
         speeds = [r["examples_per_s"] for r in rows if r.get("examples_per_s")]
         print(f"examples/s: median {statistics.median(speeds):.1f} of {len(speeds)} logged windows")
+        compiles = [r for r in rows if "compile_s" in r]
+        if compiles:  # the trainer's running total: seconds its loop waited on compiles, first steps included
+            print(f"compile_s: {compiles[-1]['compile_s']:.1f} over {compiles[-1]['compiled_shapes']:.0f} batch shapes")
         return 0
     t0 = rows[0]["time"]
     train = {r["step"]: r for r in rows if "loss" in r}

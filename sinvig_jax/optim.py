@@ -18,14 +18,11 @@ from optax.contrib import MuonDimensionNumbers
 NO_DECAY_NAMES = ("bias", "scale", "head_scale")
 
 
-# The schedule's numbers. The trainer passes them into its jitted step as arrays (`hparams`), so the
-# compiled step does not depend on them: a sweep over the rate or the length of a run reuses the
-# programs of the persistent compilation cache instead of compiling every batch width again.
-HPARAMS = ("lr", "muon_lr", "warmup_frac", "end_lr_frac", "total_steps")
-
-
 def hparams(c: ml_collections.ConfigDict, total_steps: int) -> dict[str, np.ndarray]:
-    """The `HPARAMS` values of `config.optim` and the run's length, as float32 / int32 scalars."""
+    """The schedule's numbers (`config.optim`'s rates, warmup and end fractions, and the run's length)
+    as float32 / int32 scalars. The trainer passes them into its jitted step as arrays, so the compiled
+    step does not depend on them: a sweep over the rate or the length of a run reuses the programs of
+    the persistent compilation cache instead of compiling every batch width again."""
     return {"lr": np.float32(c.lr), "muon_lr": np.float32(c.get("muon_lr", c.lr)),
             "warmup_frac": np.float32(c.warmup_frac), "end_lr_frac": np.float32(c.end_lr_frac),
             "total_steps": np.int32(total_steps)}

@@ -202,14 +202,14 @@ def test_one_compiled_step_for_every_rate_and_length():
         model = build_model(config.model)
         tx, schedule = optim.make_optimizer(config.optim, total)
         state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))  # noqa: B023
-        fn = train.make_train_step(model, tx, schedule, config)
+        step = jax.jit(train.make_train_step(model, tx, schedule, config))
         hp = optim.hparams(config.optim, total)
         batches = list(synthetic_batches(3))
-        texts.append(jax.jit(fn).lower(state, batches[0], hp).as_text())
+        texts.append(step.lower(state, batches[0], hp).as_text())
         traced, const = state, state
         for k, b in enumerate(batches):
-            traced, m_traced = jax.jit(fn)(traced, b, hp)
-            const, m_const = jax.jit(fn)(const, b)
+            traced, m_traced = step(traced, b, hp)
+            const, m_const = step(const, b)
             np.testing.assert_allclose(float(m_traced["loss"]), float(m_const["loss"]), rtol=1e-5)
             np.testing.assert_allclose(float(m_traced["lr"]), float(schedule(k)), rtol=1e-6)
         results.append(float(m_traced["loss"]))
