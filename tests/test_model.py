@@ -78,6 +78,10 @@ def test_resnet_stride_and_channels():
     small = jax.eval_shape(lambda x: ResNet(18, 16, 3).init_with_output(jax.random.key(0), x)[0],
                            jax.ShapeDtypeStruct((1, 64, 64, 3), jnp.float32))
     assert small.shape == (1, 4, 4, resnet_out_channels(18, 16, 3)) == (1, 4, 4, 64)
+    # ResNet-10: the same grid and channels from one basic block per stage, half of ResNet-18's convs
+    r10, r18 = (jax.eval_shape(ResNet(d, 16, 3).init, jax.random.key(0), jnp.zeros((1, 64, 64, 3))) for d in (10, 18))
+    convs = lambda v: sum(k[-1].key == "kernel" for k, _ in jax.tree_util.tree_leaves_with_path(v))  # noqa: E731
+    assert convs(r10) == 1 + 3 * 2 + 2 and convs(r18) == 1 + 3 * 4 + 2  # stem, 3x3s, 1x1 downsamples
 
 
 @pytest.mark.parametrize("variant", VARIANTS)

@@ -53,6 +53,19 @@ def test_refer_split_is_unambiguous_training_language():
     assert exs[0].to_record().to_bytes() != generate_example(CFG, "train", 0).to_record().to_bytes()
 
 
+def test_refer_split_with_relational_and_pointing_requests():
+    cfg = CFG.replace(n_refer=60, p_refer_selector=0.4, p_refer_gesture=0.2)
+    exs = list(generate_split(cfg, "refer"))
+    modes = {m: sum(ex.mode == m for ex in exs) for m in ("attr", "selector", "gesture")}
+    assert sum(modes.values()) == 60 and min(modes.values()) >= 5, modes
+    for ex in exs:  # still unambiguous: the ordinal / relational request or the gesture alone picks it
+        assert ex.candidates0 == [ex.target] and not ex.turns, (ex.index, ex.mode)
+        assert (ex.scene.gesture is not None) == (ex.mode == "gesture")
+    assert any(ex.request_desc.order or ex.request_desc.near is not None or ex.request_desc.side
+               or ex.request_desc.between for ex in exs if ex.mode == "selector")
+    assert {ex.mode for ex in generate_split(CFG.replace(n_refer=20), "refer")} == {"attr"}  # without the knobs
+
+
 def test_questions_are_informative_and_dialogue_ends_at_target(train, heldout_splits):
     for ex in _labeled(train, heldout_splits):
         cands = ex.candidates0

@@ -24,6 +24,8 @@ def main(argv=None) -> dict:
     p.add_argument("--hri", type=int, help="examples per hri subset (3 subsets)")
     p.add_argument("--refer", type=int, help="referring requests without dialogue (grounding data)")
     p.add_argument("--image-size", type=int)
+    p.add_argument("--refer-selector", type=float, help="share of refer requests that are ordinal / relational")
+    p.add_argument("--refer-gesture", type=float, help="share of refer requests that point (a gesture)")
     p.add_argument("--splits", default=",".join(SPLITS), help="comma-separated subset of " + ",".join(SPLITS))
     p.add_argument("--workers", type=int, default=1, help="processes (output is identical for any value)")
     p.add_argument("--no-progress", action="store_true")
@@ -31,7 +33,8 @@ def main(argv=None) -> dict:
 
     cfg = WorldConfig.small() if a.small else WorldConfig()
     kw = {"seed": a.seed, "n_train": a.train, "n_val": a.val, "n_test": a.test, "n_unlabeled": a.unlabeled,
-          "n_hri_per_subset": a.hri, "n_refer": a.refer, "image_size": a.image_size}
+          "n_hri_per_subset": a.hri, "n_refer": a.refer, "image_size": a.image_size,
+          "p_refer_selector": a.refer_selector, "p_refer_gesture": a.refer_gesture}
     cfg = cfg.replace(**{k: v for k, v in kw.items() if v is not None})
     splits = [s for s in a.splits.split(",") if s]
     bad = [s for s in splits if s not in SPLITS]

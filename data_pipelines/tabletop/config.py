@@ -40,6 +40,11 @@ class WorldConfig:
     p_clutter: float = 0.4
     p_selector_request: float = 0.08  # ordinal / relational requests in the common splits
     p_affordance_request: float = 0.06
+    # the refer split's requests (all unambiguous): ordinal / relational selectors ('the second cup from
+    # the left', 'the cup near the bowl') and pointing gestures, the rest attributes. 0 and 0: attributes
+    # only, as RefCOCO without its relational expressions (the world before this knob)
+    p_refer_selector: float = 0.0
+    p_refer_gesture: float = 0.0
     p_heldout_target: float = 0.2  # val/test: fraction of targets drawn from the held-out combos
     heldout_in_unlabeled: bool = True  # the self-evolution pool may show held-out combos
     max_turns: int = 5

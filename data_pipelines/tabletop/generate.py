@@ -100,6 +100,10 @@ def generate_example(cfg: WorldConfig, split: str, index: int) -> Example:
         mode = "gesture"
     elif hri == "language":
         mode = "selector" if rng.random() < 0.6 else "afford"
+    elif split == "refer" and (cfg.p_refer_selector or cfg.p_refer_gesture):
+        r = rng.random()  # no draw without the knobs: the attribute-only refer split stays as it was
+        mode = ("selector" if r < cfg.p_refer_selector else
+                "gesture" if r < cfg.p_refer_selector + cfg.p_refer_gesture else "attr")
     elif not labeled or split == "refer":
         mode = "attr"
     else:
@@ -196,7 +200,7 @@ def _attempt(cfg, rng, split, index, mode, ambiguous, style, hri, allow_heldout,
     if desc is None:
         return None
     cands = match(scene, desc)
-    if target not in cands:
+    if target not in cands or (split == "refer" and len(cands) != 1):  # refer: the request alone decides
         return None
     turns = annotator.script_dialogue(scene, target, cands, style, rng, cfg.max_turns)
     if turns is None:

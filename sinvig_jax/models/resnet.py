@@ -27,6 +27,7 @@ import jax.numpy as jnp
 
 # depth -> (block type, blocks per stage)
 RESNET_SPECS: dict[int, tuple[str, tuple[int, ...]]] = {
+    10: ("basic", (1, 1, 1, 1)),  # one block per stage: small CPU models
     18: ("basic", (2, 2, 2, 2)),
     34: ("basic", (3, 4, 6, 3)),
     50: ("bottleneck", (3, 4, 6, 3)),
