@@ -64,6 +64,8 @@ def test_refer_split_with_relational_and_pointing_requests():
     assert any(ex.request_desc.order or ex.request_desc.near is not None or ex.request_desc.side
                or ex.request_desc.between for ex in exs if ex.mode == "selector")
     assert {ex.mode for ex in generate_split(CFG.replace(n_refer=20), "refer")} == {"attr"}  # without the knobs
+    with pytest.raises(ValueError, match="p_refer_selector"):
+        CFG.replace(p_refer_selector=0.7, p_refer_gesture=0.4)
 
 
 def test_questions_are_informative_and_dialogue_ends_at_target(train, heldout_splits):

@@ -35,7 +35,10 @@ def main(argv=None) -> dict:
     kw = {"seed": a.seed, "n_train": a.train, "n_val": a.val, "n_test": a.test, "n_unlabeled": a.unlabeled,
           "n_hri_per_subset": a.hri, "n_refer": a.refer, "image_size": a.image_size,
           "p_refer_selector": a.refer_selector, "p_refer_gesture": a.refer_gesture}
-    cfg = cfg.replace(**{k: v for k, v in kw.items() if v is not None})
+    try:
+        cfg = cfg.replace(**{k: v for k, v in kw.items() if v is not None})
+    except ValueError as e:
+        p.error(str(e))
     splits = [s for s in a.splits.split(",") if s]
     bad = [s for s in splits if s not in SPLITS]
     if bad:

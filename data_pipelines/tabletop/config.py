@@ -49,6 +49,12 @@ class WorldConfig:
     heldout_in_unlabeled: bool = True  # the self-evolution pool may show held-out combos
     max_turns: int = 5
 
+    def __post_init__(self):
+        shares = (self.p_refer_selector, self.p_refer_gesture)
+        if min(shares) < 0 or sum(shares) > 1:
+            raise ValueError(f"p_refer_selector {self.p_refer_selector} and p_refer_gesture {self.p_refer_gesture} "
+                             "must be >= 0 and sum to at most 1 (shares of the refer split's requests)")
+
     def n(self, split: str) -> int:
         if split == "hri":
             return 3 * self.n_hri_per_subset
