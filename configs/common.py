@@ -56,6 +56,10 @@ def base_config() -> ml_collections.ConfigDict:
 
     c.train = ml_collections.ConfigDict()
     c.train.total_steps = 1000
+    # > 0: train() may take this many wall seconds, evals and checkpoints included. At each log step it
+    # sets the run's length from the measured pace (at most total_steps, as a steady schedule decays
+    # to its end there; train.budget_total_steps); a resumed run keeps its checkpoint's length.
+    c.train.time_budget_s = 0.0
     c.train.label_smoothing = 0.1
     c.train.region_loss_weight = 1.0  # with model.region_heads: weight of the region word + box losses
     # with model.region_heads: word and box logits on the first K object-holding cells only (0 = all cells;

@@ -100,8 +100,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # At 64 px, 2950 steps took 19 min 47 s alone on the fourth session's 2 cores; a 96 px step costs
     # 1.6x as much, hence 1850 steps with the conv stem, 2200 with the patchify stem's cheaper step,
     # and 1700 with Muon's dearer one (0.55-0.59 s against 0.42-0.45 s a step in whole runs;
-    # BENCHMARKS.md): 18 min 14 s with a warm compile cache, 23 min 46 s cold.
-    c.train.total_steps = 1700
+    # BENCHMARKS.md): 18 min 14 s with a warm compile cache, but 22-24 min cold. How fast this shared
+    # machine runs drifts by up to 2x from hour to hour (0.42-0.85 s a step) and a cold start compiles
+    # the six batch shapes for 4-6 min, so no fixed length keeps the 20 minutes. The run sets its own
+    # from the measured pace instead (train.time_budget_s; process start-up and exit come on top), at
+    # most 2400 steps. `--config.train.time_budget_s=0 --config.train.total_steps=1700` is the fixed
+    # run of the fifteenth to eighteenth sessions.
+    c.train.total_steps = 2400
+    c.train.time_budget_s = 1150.0
     c.train.log_every = 25
     c.train.eval_every = 550
     # the whole val split (300 dialogues; the last batch padded): 128 dialogues were +-4 points and
@@ -118,6 +124,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
     if arg == "smoke":  # a few steps, for tests and quick checks
         c.train.total_steps = 4
+        c.train.time_budget_s = 0.0
         c.train.log_every = 1
         c.train.eval_every = 0
         c.train.ckpt_every = 2

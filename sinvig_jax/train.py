@@ -467,6 +467,38 @@ def enable_compile_cache(path: str) -> str:
     return path
 
 
+# train.time_budget_s: the costs assumed for an eval and a checkpoint until the run has measured one
+BUDGET_EVAL_GUESS_S = 30.0
+BUDGET_CKPT_GUESS_S = 5.0
+
+
+def _multiples(after: int, upto: int, every: int) -> int:
+    """How many multiples of `every` lie in (after, upto]."""
+    return upto // every - after // every if every > 0 else 0
+
+
+def budget_total_steps(step: int, elapsed_s: float, budget_s: float, step_s: float, *, max_steps: int,
+                       eval_every: int = 0, eval_s: float = 0.0, ckpt_every: int = 0, ckpt_s: float = 0.0) -> int:
+    """The run's length under `train.time_budget_s`: the largest total in [step, max_steps] for which
+    the steps left (at `step_s` each), the evals (every `eval_every` steps and at the end, `eval_s`
+    each) and the checkpoints (every `ckpt_every` steps and at the end, `ckpt_s` each) end within
+    `budget_s` of the run's start, `elapsed_s` of it being gone at `step`. `step` itself when nothing
+    more fits (the run then ends there, with its final eval and checkpoint)."""
+    if step_s <= 0:
+        raise ValueError(f"step_s must be > 0, got {step_s}")
+
+    def fits(total: int) -> bool:
+        evals = (_multiples(step, total, eval_every) + (total % eval_every != 0)) if eval_every else 0
+        ckpts = _multiples(step, total, ckpt_every) + (not ckpt_every or total % ckpt_every != 0)
+        return elapsed_s + (total - step) * step_s + evals * eval_s + ckpts * ckpt_s <= budget_s
+
+    lo, hi = step, max(step, max_steps)  # the cost only grows with the total: bisect for the last fit
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        lo, hi = (mid, hi) if fits(mid) else (lo, mid - 1)
+    return lo
+
+
 def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | None = None) -> dict[str, Any]:
     """Trains (or resumes) in `workdir`; returns the final metrics. `stop_after` ends early at that step
     (tests use it to simulate an interrupted run). Called from a script, keep the call under
@@ -476,6 +508,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     from sinvig_jax.inference import make_grounder
     from sinvig_jax.tokenizer import Tokenizer
 
+    t_begin = time.perf_counter()  # train.time_budget_s counts from here
     os.makedirs(workdir, exist_ok=True)
     is_main = jax.process_index() == 0
     if config.train.get("compile_cache"):
@@ -495,7 +528,10 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
 
     # -- model, optimiser, shardings -----------------------------------------------------------------
     model = build_model(config.model)
-    total_steps = int(config.train.total_steps)
+    total_steps = max_steps = int(config.train.total_steps)
+    budget = float(config.train.get("time_budget_s", 0.0) or 0.0)
+    if budget < 0:
+        raise ValueError(f"train.time_budget_s must be >= 0 s (0 = off), got {budget}")
     tx, schedule = optim.make_optimizer(config.optim, total_steps)
     init_fn = functools.partial(init_state, model, tx, config)
     abstract = jax.eval_shape(init_fn, jax.random.key(config.seed))
@@ -508,8 +544,14 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     ckpt = ckpt_lib.Checkpointer(workdir, keep=config.train.keep_ckpts,
                                  best_metric=config.train.best_metric or None)
     start = ckpt.latest_step()
+    budget_fixed = False  # a resumed run keeps the length its budget set (see train.time_budget_s)
     if start is not None:
-        check_resumable(ckpt.saved_config(start), config, workdir, start)
+        saved = ckpt.saved_config(start)
+        check_resumable(saved, config, workdir, start)
+        if budget:
+            total_steps = min(max_steps, int(saved.get("train", {}).get("total_steps", max_steps)))
+            budget_fixed = True
+            log.info("time budget: resuming with the checkpoint's run length, %d steps", total_steps)
         abstract_sharded = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
                                         abstract, shardings)
         restored, data_state = ckpt.restore(start, abstract_sharded.as_dict())
@@ -525,8 +567,18 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     log.info("model %s: %.2fM parameters", config.model.get("variant", ""), n_params / 1e6)
 
     replicated = NamedSharding(mesh, P())
-    hp = {k: jax.make_array_from_callback((), replicated, lambda _, v=v: v)
-          for k, v in optim.hparams(config.optim, total_steps).items()}
+    warmup_steps = max(1, round(float(config.optim.warmup_frac) * max_steps))
+
+    def run_hparams(total: int) -> dict[str, jax.Array]:
+        """optim.hparams for a run of `total` steps, as replicated arrays. Under a time budget that
+        shortens the run the warmup keeps its steps (those of total_steps) and the decay ends at
+        `total`; the compiled step takes them as inputs, so a new length compiles nothing."""
+        h = optim.hparams(config.optim, total)
+        if total != max_steps:
+            h["warmup_frac"] = np.float32(warmup_steps / total)
+        return {k: jax.make_array_from_callback((), replicated, lambda _, v=v: v) for k, v in h.items()}
+
+    hp = run_hparams(total_steps)
     train_step = jax.jit(make_train_step(model, tx, schedule, config),
                          in_shardings=(shardings, bsharding, replicated), out_shardings=(shardings, None),
                          donate_argnums=0)
@@ -553,9 +605,15 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     writer = MetricWriter(workdir, enabled=is_main)
     from tqdm import tqdm
 
-    end = total_steps if stop_after is None else min(total_steps, stop_after)
+    def ends(total: int) -> int:
+        return total if stop_after is None else min(total, stop_after)
+
+    end = ends(total_steps)
     bar = tqdm(total=total_steps, initial=start, desc="train", unit="step", disable=not is_main,
                dynamic_ncols=True, mininterval=2.0)
+    # time budget: the pace of recent log windows (steps only) and the measured eval / checkpoint costs
+    paces: list[float] = []
+    eval_s, ckpt_s = [], []
     last: dict[str, Any] = {}
     t_log, n_log = time.perf_counter(), 0
     # Length-bucketed batches (data.length_buckets) vary in text width: jit compiles once per
@@ -564,8 +622,10 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     compiled: dict[tuple[int, int], float] = {}
     compile_s = None
     global_bs = config.data.batch_size
+    step = start
     try:
-        for step in range(start + 1, end + 1):
+        while step < end:
+            step += 1
             local = next(train_iter)
             batch = {k: jax.make_array_from_process_local_data(bsharding, v) for k, v in local.items()
                      if k in batch_keys}
@@ -602,6 +662,27 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                 row.update(region_log_row(m))
                 if n_log:
                     row.update(step_time_s=dt / n_log, examples_per_s=n_log * global_bs / dt)
+                if budget and not budget_fixed and n_log:
+                    paces.append(dt / n_log)
+                    total = budget_total_steps(
+                        step, time.perf_counter() - t_begin, budget, float(np.median(paces[-8:])),
+                        max_steps=max_steps, eval_every=eval_every,
+                        eval_s=float(np.mean(eval_s)) if eval_s else BUDGET_EVAL_GUESS_S,
+                        ckpt_every=int(config.train.ckpt_every),
+                        ckpt_s=float(np.mean(ckpt_s)) if ckpt_s else BUDGET_CKPT_GUESS_S)
+                    if jax.process_count() > 1:  # every process must run the same steps: process 0's
+                        from jax.experimental import multihost_utils
+                        total = int(multihost_utils.broadcast_one_to_all(np.int32(total)))
+                    if total != total_steps:
+                        if len(paces) == 1:
+                            log.info("time budget %.0f s: %.0f s gone at step %d, %.3f s a step: %d steps "
+                                     "(train.total_steps %d)", budget, time.perf_counter() - t_begin, step,
+                                     paces[-1], total, max_steps)
+                        total_steps, hp = total, run_hparams(total)
+                        end = ends(total_steps)
+                        bar.total = total_steps
+                        bar.refresh()
+                    row["total_steps"] = total_steps
                 for k, task in enumerate(TASKS):
                     if m["task_tokens"][k] > 0:
                         row[f"train/{task.value}_loss"] = m["task_loss"][k] / m["task_tokens"][k]
@@ -612,13 +693,22 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                 t_log, n_log = time.perf_counter(), 0
             eval_metrics = None
             if eval_every and (step % eval_every == 0 or step == total_steps):
+                t_eval = time.perf_counter()
                 eval_metrics = run_eval(state)
-                writer.write(step, eval_metrics)
+                eval_s.append(time.perf_counter() - t_eval)
+                writer.write(step, {**eval_metrics, "eval_time_s": eval_s[-1]})
                 last.update(eval_metrics)
                 log.info("step %d: %s", step, eval_metrics)
                 t_log, n_log = time.perf_counter(), 0
             if step % config.train.ckpt_every == 0 or step == end:
-                ckpt.save(step, state.as_dict(), train_iter.get_state(), config, metrics=eval_metrics)
+                t_ckpt = time.perf_counter()
+                run_config = config
+                if total_steps != max_steps:  # the length a budget set, for a resumed run to keep
+                    run_config = config.copy_and_resolve_references()
+                    run_config.train.total_steps = total_steps
+                ckpt.save(step, state.as_dict(), train_iter.get_state(), run_config, metrics=eval_metrics)
+                ckpt_s.append(time.perf_counter() - t_ckpt)
+                t_log += ckpt_s[-1]  # not step time
     finally:
         bar.close()
         train_iter.close()  # stops grain's worker processes and frees their shared-memory batches
@@ -627,6 +717,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     last["compile_s"] = compile_s
     last["compiled_shapes"] = len(compiled)
     last["step"] = end
+    last["total_steps"] = total_steps
+    if budget:
+        log.info("time budget %.0f s: ended at step %d after %.0f s", budget, end, time.perf_counter() - t_begin)
     return last
 
 

@@ -103,6 +103,70 @@ def test_resume_matches_uninterrupted_with_length_buckets_and_region_heads(tiny_
     assert any("examples_per_s" in r for r in rows)
 
 
+def test_budget_total_steps_fits_the_steps_evals_and_checkpoints_left():
+    bts = train.budget_total_steps
+    kw = dict(max_steps=2400, eval_every=550, eval_s=20.0, ckpt_every=550, ckpt_s=5.0)
+    # 100 s gone at step 25, 0.5 s a step, 1200 s in all: 1100 s for steps, evals and checkpoints.
+    total = bts(25, 100.0, 1200.0, 0.5, **kw)
+    # evals and checkpoints at 550, 1100, 1650 and at the end: 4 x 25 s
+    assert total == 25 + int((1100.0 - 4 * 25.0) / 0.5) == 2025
+    assert 100.0 + (total - 25) * 0.5 + 4 * 25.0 <= 1200.0 < 100.0 + (total + 1 - 25) * 0.5 + 4 * 25.0
+    assert bts(25, 100.0, 1e9, 0.5, **kw) == 2400  # never beyond train.total_steps
+    assert bts(25, 1300.0, 1200.0, 0.5, **kw) == 25  # over budget: end here
+    # at step 600 (550 done), 700 s left: 1100, 1650 and the end, 3 x 25 s
+    assert bts(600, 500.0, 1200.0, 0.5, **kw) == 600 + int((700.0 - 3 * 25.0) / 0.5) == 1850
+    # an end on a multiple of eval_every has no extra final eval
+    assert bts(0, 0.0, 550 * 1.0 + 25.0, 1.0, **kw) == 550
+    assert bts(0, 0.0, 10.0, 1.0, max_steps=100) == 10  # no evals, no checkpoint cost
+    with pytest.raises(ValueError, match="step_s must be > 0"):
+        bts(0, 0.0, 10.0, 0.0, max_steps=100)
+
+
+def test_time_budget_sets_the_run_length_and_a_resume_keeps_it(runs, tmp_path):
+    cfg, full, _, _ = runs
+    # A budget no run fits: the first log step with a timed step (step 2; step 1 compiles) ends the run,
+    # with its checkpoint, the schedule ended there, and the length saved for a resume to keep.
+    tight = cfg.copy_and_resolve_references()
+    tight.train.time_budget_s = 1e-6
+    work = str(tmp_path / "tight")
+    final = train.train(tight, work)
+    assert final["step"] == 2 and final["total_steps"] == 2
+    rows = read_jsonl(os.path.join(work, "metrics.jsonl"))
+    assert [r["total_steps"] for r in rows if "total_steps" in r] == [2]
+    np.testing.assert_allclose(losses(work)[1], losses(full)[1], rtol=1e-6)
+    assert ckpt_lib.Checkpointer(work).latest_step() == 2
+    assert ckpt_lib.Checkpointer(work).saved_config(2)["train"]["total_steps"] == 2
+    again = train.train(tight, work)  # resumed: the checkpoint's length, so nothing left to run
+    assert again["step"] == 2 and again["total_steps"] == 2
+    # A budget every run fits: the config's length and the same losses as without one.
+    ample = cfg.copy_and_resolve_references()
+    ample.train.time_budget_s = 1e9
+    work = str(tmp_path / "ample")
+    assert train.train(ample, work)["total_steps"] == 8
+    a, b = losses(full), losses(work)
+    np.testing.assert_allclose([b[s] for s in range(1, 9)], [a[s] for s in range(1, 9)], rtol=1e-5)
+    bad = cfg.copy_and_resolve_references()
+    bad.train.time_budget_s = -1.0
+    with pytest.raises(ValueError, match="train.time_budget_s must be >= 0"):
+        train.train(bad, str(tmp_path / "bad"))
+
+
+def test_shortened_schedule_keeps_its_warmup_and_ends_at_the_new_length():
+    """What train() passes into the step when a budget shortens a run (run_hparams): the warmup's
+    steps are those of train.total_steps, the decay reaches the end rate at the new length."""
+    from configs import common
+    from sinvig_jax import optim
+
+    c = common.base_config().optim
+    c.warmup_frac, c.lr, c.end_lr_frac = 0.03, 1e-3, 0.0
+    hp = optim.hparams(c, 1500)
+    hp["warmup_frac"] = np.float32(round(0.03 * 2400) / 1500)  # 72 warmup steps, as of 2400
+    sched = optim.learning_rate_schedule(c, 1500, hp)
+    assert float(sched(36)) == pytest.approx(0.5e-3)
+    assert float(sched(72)) == pytest.approx(1e-3)
+    assert float(sched(1500)) == pytest.approx(0.0, abs=1e-9)
+
+
 def test_checkpoint_contents(runs):
     cfg, full, _, _ = runs
     root, step = ckpt_lib.resolve(full)
