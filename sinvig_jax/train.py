@@ -472,6 +472,15 @@ BUDGET_EVAL_GUESS_S = 30.0
 BUDGET_CKPT_GUESS_S = 5.0
 
 
+def process0_value(x: int) -> int:
+    """`x` as process 0 has it, in every process (one collective; `x` itself in a single process)."""
+    if jax.process_count() == 1:
+        return int(x)
+    from jax.experimental import multihost_utils
+
+    return int(multihost_utils.broadcast_one_to_all(np.int32(x)))
+
+
 def _multiples(after: int, upto: int, every: int) -> int:
     """How many multiples of `every` lie in (after, upto]."""
     return upto // every - after // every if every > 0 else 0
@@ -670,9 +679,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                         eval_s=float(np.mean(eval_s)) if eval_s else BUDGET_EVAL_GUESS_S,
                         ckpt_every=int(config.train.ckpt_every),
                         ckpt_s=float(np.mean(ckpt_s)) if ckpt_s else BUDGET_CKPT_GUESS_S)
-                    if jax.process_count() > 1:  # every process must run the same steps: process 0's
-                        from jax.experimental import multihost_utils
-                        total = int(multihost_utils.broadcast_one_to_all(np.int32(total)))
+                    total = process0_value(total)  # every process must run the same steps
                     if total != total_steps:
                         if len(paces) == 1:
                             log.info("time budget %.0f s: %.0f s gone at step %d, %.3f s a step: %d steps "

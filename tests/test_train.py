@@ -130,6 +130,7 @@ def test_two_processes_match_one_device():
     assert sorted(o["process"] for o in outs) == [0, 1]
     for o in outs:
         assert o["processes"] == 2 and o["devices"] == 2 and o["finite"]
+        assert o["agreed"] == 100  # train.process0_value: process 0's value in both
         np.testing.assert_allclose(o["losses"], base, rtol=1e-4)
 
 
