@@ -518,6 +518,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     from sinvig_jax.tokenizer import Tokenizer
 
     t_begin = time.perf_counter()  # train.time_budget_s counts from here
+    budget = float(config.train.get("time_budget_s", 0.0) or 0.0)
+    if budget < 0:
+        raise ValueError(f"train.time_budget_s must be >= 0 s (0 = off), got {budget}")
     os.makedirs(workdir, exist_ok=True)
     is_main = jax.process_index() == 0
     if config.train.get("compile_cache"):
@@ -538,9 +541,6 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     # -- model, optimiser, shardings -----------------------------------------------------------------
     model = build_model(config.model)
     total_steps = max_steps = int(config.train.total_steps)
-    budget = float(config.train.get("time_budget_s", 0.0) or 0.0)
-    if budget < 0:
-        raise ValueError(f"train.time_budget_s must be >= 0 s (0 = off), got {budget}")
     tx, schedule = optim.make_optimizer(config.optim, total_steps)
     init_fn = functools.partial(init_state, model, tx, config)
     abstract = jax.eval_shape(init_fn, jax.random.key(config.seed))

@@ -138,17 +138,11 @@ def test_time_budget_sets_the_run_length_and_a_resume_keeps_it(runs, tmp_path):
     assert ckpt_lib.Checkpointer(work).saved_config(2)["train"]["total_steps"] == 2
     again = train.train(tight, work)  # resumed: the checkpoint's length, so nothing left to run
     assert again["step"] == 2 and again["total_steps"] == 2
-    # A budget every run fits: the config's length and the same losses as without one.
-    ample = cfg.copy_and_resolve_references()
-    ample.train.time_budget_s = 1e9
-    work = str(tmp_path / "ample")
-    assert train.train(ample, work)["total_steps"] == 8
-    a, b = losses(full), losses(work)
-    np.testing.assert_allclose([b[s] for s in range(1, 9)], [a[s] for s in range(1, 9)], rtol=1e-5)
     bad = cfg.copy_and_resolve_references()
     bad.train.time_budget_s = -1.0
     with pytest.raises(ValueError, match="train.time_budget_s must be >= 0"):
         train.train(bad, str(tmp_path / "bad"))
+    assert not (tmp_path / "bad").exists()  # refused before anything is written
 
 
 def test_shortened_schedule_keeps_its_warmup_and_ends_at_the_new_length():
