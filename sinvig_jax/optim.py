@@ -18,13 +18,21 @@ from optax.contrib import MuonDimensionNumbers
 NO_DECAY_NAMES = ("bias", "scale", "head_scale")
 
 
-def hparams(c: ml_collections.ConfigDict, total_steps: int) -> dict[str, np.ndarray]:
+def hparams(c: ml_collections.ConfigDict, total_steps: int, warmup_of: int | None = None
+            ) -> dict[str, np.ndarray]:
     """The schedule's numbers (`config.optim`'s rates, warmup and end fractions, and the run's length)
     as float32 / int32 scalars. The trainer passes them into its jitted step as arrays, so the compiled
     step does not depend on them: a sweep over the rate or the length of a run reuses the programs of
-    the persistent compilation cache instead of compiling every batch width again."""
+    the persistent compilation cache instead of compiling every batch width again.
+
+    `warmup_of`: the length whose warmup the run keeps (default `total_steps`). A run that a time
+    budget shortens (train.time_budget_s) warms up over the steps of its planned length, and its
+    warmup fraction is rescaled to the new one (the schedule rounds it back to those steps)."""
+    frac = np.float32(c.warmup_frac)
+    if warmup_of is not None and warmup_of != total_steps:
+        frac = np.float32(max(1, round(float(c.warmup_frac) * warmup_of)) / total_steps)
     return {"lr": np.float32(c.lr), "muon_lr": np.float32(c.get("muon_lr", c.lr)),
-            "warmup_frac": np.float32(c.warmup_frac), "end_lr_frac": np.float32(c.end_lr_frac),
+            "warmup_frac": frac, "end_lr_frac": np.float32(c.end_lr_frac),
             "total_steps": np.int32(total_steps)}
 
 

@@ -576,15 +576,10 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     log.info("model %s: %.2fM parameters", config.model.get("variant", ""), n_params / 1e6)
 
     replicated = NamedSharding(mesh, P())
-    warmup_steps = max(1, round(float(config.optim.warmup_frac) * max_steps))
-
     def run_hparams(total: int) -> dict[str, jax.Array]:
-        """optim.hparams for a run of `total` steps, as replicated arrays. Under a time budget that
-        shortens the run the warmup keeps its steps (those of total_steps) and the decay ends at
-        `total`; the compiled step takes them as inputs, so a new length compiles nothing."""
-        h = optim.hparams(config.optim, total)
-        if total != max_steps:
-            h["warmup_frac"] = np.float32(warmup_steps / total)
+        """optim.hparams for a run of `total` steps (the warmup of train.total_steps), as replicated
+        arrays: the compiled step takes them as inputs, so a length a time budget sets compiles nothing."""
+        h = optim.hparams(config.optim, total, warmup_of=max_steps)
         return {k: jax.make_array_from_callback((), replicated, lambda _, v=v: v) for k, v in h.items()}
 
     hp = run_hparams(total_steps)
@@ -673,8 +668,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                     row.update(step_time_s=dt / n_log, examples_per_s=n_log * global_bs / dt)
                 if budget and not budget_fixed and n_log:
                     paces.append(dt / n_log)
+                    elapsed = time.perf_counter() - t_begin
                     total = budget_total_steps(
-                        step, time.perf_counter() - t_begin, budget, float(np.median(paces[-8:])),
+                        step, elapsed, budget, float(np.median(paces[-8:])),
                         max_steps=max_steps, eval_every=eval_every,
                         eval_s=float(np.mean(eval_s)) if eval_s else BUDGET_EVAL_GUESS_S,
                         ckpt_every=int(config.train.ckpt_every),
@@ -683,7 +679,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                     if total != total_steps:
                         if len(paces) == 1:
                             log.info("time budget %.0f s: %.0f s gone at step %d, %.3f s a step: %d steps "
-                                     "(train.total_steps %d)", budget, time.perf_counter() - t_begin, step,
+                                     "(train.total_steps %d)", budget, elapsed, step,
                                      paces[-1], total, max_steps)
                         total_steps, hp = total, run_hparams(total)
                         end = ends(total_steps)

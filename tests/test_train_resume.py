@@ -146,15 +146,14 @@ def test_time_budget_sets_the_run_length_and_a_resume_keeps_it(runs, tmp_path):
 
 
 def test_shortened_schedule_keeps_its_warmup_and_ends_at_the_new_length():
-    """What train() passes into the step when a budget shortens a run (run_hparams): the warmup's
-    steps are those of train.total_steps, the decay reaches the end rate at the new length."""
+    """What train() passes into the step when a budget shortens a run (optim.hparams' warmup_of): the
+    warmup's steps are those of train.total_steps, the decay reaches the end rate at the new length."""
     from configs import common
     from sinvig_jax import optim
 
     c = common.base_config().optim
     c.warmup_frac, c.lr, c.end_lr_frac = 0.03, 1e-3, 0.0
-    hp = optim.hparams(c, 1500)
-    hp["warmup_frac"] = np.float32(round(0.03 * 2400) / 1500)  # 72 warmup steps, as of 2400
+    hp = optim.hparams(c, 1500, warmup_of=2400)  # 72 warmup steps, as of 2400
     sched = optim.learning_rate_schedule(c, 1500, hp)
     assert float(sched(36)) == pytest.approx(0.5e-3)
     assert float(sched(72)) == pytest.approx(1e-3)
