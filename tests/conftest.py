@@ -16,6 +16,7 @@ def _xla_flags(flags: str) -> str:
 os.environ["XLA_FLAGS"] = _xla_flags(os.environ.get("XLA_FLAGS", ""))
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+import contextlib  # noqa: E402
 import random  # noqa: E402
 
 import pytest  # noqa: E402
@@ -36,6 +37,28 @@ def tokenizer(tmp_path_factory):
 
     path = tmp_path_factory.mktemp("tok") / "tok.model"
     return Tokenizer.train(corpus(), path, vocab_size=1200)
+
+
+@contextlib.contextmanager
+def persistent_compile_cache(directory: str):
+    """JAX's persistent compilation cache in `directory` for the block, every program stored (no minimum
+    compile time or size), the process's settings restored after. Each `jax.jit` of a new function
+    compiles its own programs; with the cache an identical program is loaded instead."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache
+
+    keys = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+            "jax_persistent_cache_min_entry_size_bytes")
+    before = {k: getattr(jax.config, k) for k in keys}
+    for k, v in zip(keys, (directory, 0, 0), strict=True):
+        jax.config.update(k, v)
+    compilation_cache.reset_cache()
+    try:
+        yield
+    finally:
+        for k, v in before.items():
+            jax.config.update(k, v)
+        compilation_cache.reset_cache()
 
 
 def tiny_model_config(**overrides):

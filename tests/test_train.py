@@ -14,6 +14,7 @@ from jax.sharding import NamedSharding
 from configs import common
 from sinvig_jax import optim, train
 from sinvig_jax.models import build_model, get_model_config
+from tests.conftest import persistent_compile_cache
 
 pytestmark = pytest.mark.skipif(jax.device_count() < 8, reason="needs 8 (fake) devices: see tests/conftest.py")
 
@@ -192,28 +193,30 @@ def test_schedule_is_optaxs_and_takes_traced_numbers():
                                        rtol=1e-5, atol=1e-9)
 
 
-def test_one_compiled_step_for_every_rate_and_length():
+def test_one_compiled_step_for_every_rate_and_length(tmp_path):
     """With optim.hparams as arguments the lowered step is the same program for another rate, Muon rate,
-    warmup or length (the trainer's compiles are shared by a sweep's arms), and gives the losses of the
-    step with those numbers as constants."""
+    warmup or length (the trainer's compiles are shared by a sweep's arms: the second config's step loads
+    from the persistent cache), and gives the losses of the step with those numbers as constants."""
     texts, results = [], []
-    for lr, muon_lr, warmup, total in ((1e-2, 0.02, 0.0, 10), (3e-3, 0.05, 0.2, 40)):
-        config = tiny_config(data=1, fsdp=1)
-        config.optim.update(name="muon", lr=lr, muon_lr=muon_lr, warmup_frac=warmup)
-        model = build_model(config.model)
-        tx, schedule = optim.make_optimizer(config.optim, total)
-        state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))  # noqa: B023
-        step = jax.jit(train.make_train_step(model, tx, schedule, config))
-        hp = optim.hparams(config.optim, total)
-        batches = list(synthetic_batches(3))
-        texts.append(step.lower(state, batches[0], hp).as_text())
-        traced, const = state, state
-        for k, b in enumerate(batches):
-            traced, m_traced = step(traced, b, hp)
-            const, m_const = step(const, b)
-            np.testing.assert_allclose(float(m_traced["loss"]), float(m_const["loss"]), rtol=1e-5)
-            np.testing.assert_allclose(float(m_traced["lr"]), float(schedule(k)), rtol=1e-6)
-        results.append(float(m_traced["loss"]))
+    with persistent_compile_cache(str(tmp_path / "cache")):
+        for lr, muon_lr, warmup, total in ((1e-2, 0.02, 0.0, 10), (3e-3, 0.05, 0.2, 40)):
+            config = tiny_config(data=1, fsdp=1)
+            config.optim.update(name="muon", lr=lr, muon_lr=muon_lr, warmup_frac=warmup)
+            model = build_model(config.model)
+            tx, schedule = optim.make_optimizer(config.optim, total)
+            state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))  # noqa: B023
+            step = jax.jit(train.make_train_step(model, tx, schedule, config))
+            hp = optim.hparams(config.optim, total)
+            batches = list(synthetic_batches(3))
+            texts.append(step.lower(state, batches[0], hp).as_text())
+            traced, const = state, state
+            for k, b in enumerate(batches):
+                traced, m_traced = step(traced, b, hp)
+                np.testing.assert_allclose(float(m_traced["lr"]), float(schedule(k)), rtol=1e-6)
+                if warmup:  # the constants' program (a compile of its own) for the config with a warmup
+                    const, m_const = step(const, b)
+                    np.testing.assert_allclose(float(m_traced["loss"]), float(m_const["loss"]), rtol=1e-5)
+            results.append(float(m_traced["loss"]))
     assert texts[0] == texts[1]
     assert results[0] != results[1]
 
@@ -436,15 +439,17 @@ def test_region_heads_train_and_leave_inference_unchanged():
         assert np.abs(np.asarray(new.params[head]["kernel"]) - np.asarray(state.params[head]["kernel"])).max() > 0
     # the plain forward (inference) is the same model: same logits as forward_with_regions
     args = (batch["image"], batch["enc_tokens"], batch["dec_inputs"])
-    plain = model.apply({"params": new.params}, *args)
-    logits, words, bins, target, cand = model.apply({"params": new.params}, *args, method=model.forward_with_regions)
+    # jitted: the first eager apply of a model dispatches (and compiles) each of its primitives, 3x slower
+    regions = jax.jit(lambda p, *a, cells=None: model.apply({"params": p}, *a, method=model.forward_with_regions,
+                                                            region_cells=cells))
+    plain = jax.jit(lambda p, *a: model.apply({"params": p}, *a))(new.params, *args)
+    logits, words, bins, target, cand = regions(new.params, *args)
     np.testing.assert_allclose(np.asarray(plain), np.asarray(logits), rtol=1e-5, atol=1e-5)
     assert words.shape == (8, grid * grid, 1104) and bins.shape == (8, grid * grid, 4, 1000)
     assert target.shape == (8, grid * grid) and cand.shape == (8, grid * grid)
     # on chosen cells (train.region_cells): those cells' word and box logits, the pointer over all
     cells = jnp.array([[3, 0]] * 8, jnp.int32)
-    _, w2, b2, t2, _ = model.apply({"params": new.params}, *args, method=model.forward_with_regions,
-                                   region_cells=cells)
+    _, w2, b2, t2, _ = regions(new.params, *args, cells=cells)
     np.testing.assert_allclose(np.asarray(w2), np.asarray(words)[:, [3, 0]], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(b2), np.asarray(bins)[:, [3, 0]], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(t2), np.asarray(target), rtol=1e-5, atol=1e-5)

@@ -10,7 +10,7 @@ import pytest
 from sinvig_jax import checkpoint as ckpt_lib
 from sinvig_jax import train
 from sinvig_jax.metric_writers import read_jsonl
-from tests.conftest import tiny_train_config
+from tests.conftest import persistent_compile_cache, tiny_train_config
 
 
 def losses(workdir):
@@ -19,21 +19,10 @@ def losses(workdir):
 
 @pytest.fixture(scope="module", autouse=True)
 def compile_cache(tmp_path_factory):
-    """JAX's persistent compilation cache for this module's runs: every `train` call jits its own step
+    """The persistent compilation cache for this module's runs: every `train` call jits its own step
     function, so without it each run recompiles the same programs (one per batch shape)."""
-    import jax
-    from jax.experimental.compilation_cache import compilation_cache
-
-    keys = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-            "jax_persistent_cache_min_entry_size_bytes")
-    before = {k: getattr(jax.config, k) for k in keys}
-    for k, v in zip(keys, (str(tmp_path_factory.mktemp("jax_cache")), 0, 0), strict=True):
-        jax.config.update(k, v)
-    compilation_cache.reset_cache()
-    yield
-    for k, v in before.items():
-        jax.config.update(k, v)
-    compilation_cache.reset_cache()
+    with persistent_compile_cache(str(tmp_path_factory.mktemp("jax_cache"))):
+        yield
 
 
 def full_and_resumed(cfg, tmp_path_factory):
@@ -49,7 +38,12 @@ def full_and_resumed(cfg, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def runs(tiny_world, tmp_path_factory):
+    """The module's one pair of runs, in configs/tabletop_tiny.py's shape: length-bucketed batches (windows
+    of 3 batches, so the step-4 checkpoint is one batch into the second window) and the region heads
+    (their targets through the pipeline). The other tests reuse its workdirs and compiled programs."""
     cfg = tiny_train_config(tiny_world, total_steps=8, log_every=1, ckpt_every=4, eval_every=0)
+    cfg.data.update(length_buckets=(32, 48), dec_length_buckets=(8,), bucket_window=3)
+    cfg.model.region_heads = True
     return full_and_resumed(cfg, tmp_path_factory)
 
 
@@ -89,14 +83,9 @@ def test_resume_with_another_optimiser_is_refused(runs):
     assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == before
 
 
-def test_resume_matches_uninterrupted_with_length_buckets_and_region_heads(tiny_world, tmp_path_factory):
-    cfg = tiny_train_config(tiny_world, total_steps=8, log_every=1, ckpt_every=4, eval_every=0)
-    # windows of 3 batches: the step-4 checkpoint is one batch into the second window
-    cfg.data.update(length_buckets=(32, 48), dec_length_buckets=(8,), bucket_window=3)
-    cfg.model.region_heads = True  # as configs/tabletop_tiny.py: region targets through the pipeline
-    bucketed = full_and_resumed(cfg, tmp_path_factory)
-    assert_resumed_exactly(bucketed)
-    rows = read_jsonl(os.path.join(bucketed[1], "metrics.jsonl"))
+def test_bucketed_run_compiles_each_width_once_and_trains_the_region_heads(runs):
+    _, full, _, _ = runs
+    rows = read_jsonl(os.path.join(full, "metrics.jsonl"))
     assert all(r["train/region_word_loss"] > 0 for r in rows if "loss" in r)
     shapes = [r["compiled_shapes"] for r in rows if "compiled_shapes" in r]
     assert shapes[0] == 1 and shapes[-1] > 1  # several batch widths, each compiled once
@@ -228,7 +217,7 @@ def test_nonfinite_loss_stops_run_with_checkpoint_intact(runs, tmp_path):
     assert all(np.isfinite(np.asarray(x)).all() for x in __import__("jax").tree.leaves(variables))
 
 
-def test_init_from_loads_params_and_starts_the_optimiser_fresh(runs, tiny_world, tmp_path):
+def test_init_from_loads_params_and_starts_the_optimiser_fresh(runs, tmp_path):
     import jax
 
     from sinvig_jax import optim
@@ -239,7 +228,8 @@ def test_init_from_loads_params_and_starts_the_optimiser_fresh(runs, tiny_world,
     assert step == 8
     # A run started from the 8-step checkpoint: its first loss is the source model's, not a fresh init's.
     warm = str(tmp_path / "warm")
-    cfg2 = tiny_train_config(tiny_world, total_steps=2, log_every=1, ckpt_every=2, eval_every=0, init_from=full)
+    cfg2 = cfg.copy_and_resolve_references()
+    cfg2.train.update(total_steps=2, ckpt_every=2, init_from=full)
     train.train(cfg2, warm)
     assert losses(warm)[1] < losses(full)[1] - 0.1
     _, after, step2 = ckpt_lib.load_for_inference(warm)
@@ -253,7 +243,7 @@ def test_init_from_loads_params_and_starts_the_optimiser_fresh(runs, tiny_world,
     jax.tree.map(np.testing.assert_array_equal, jax.device_get(warmed.params), source["params"])
     jax.tree.map(np.testing.assert_array_equal, jax.device_get(warmed.opt_state), jax.device_get(state.opt_state))
     # Another model shape: a clear error naming the parameter.
-    other = tiny_train_config(tiny_world)
+    other = cfg.copy_and_resolve_references()
     other.model.ffn_dim = cfg.model.ffn_dim * 2
     model2 = build_model(other.model)
     state2 = train.init_state(model2, tx, other, jax.random.key(1))

@@ -22,6 +22,11 @@ NormFormer extras (`normformer=True`): LayerNorm after each attention, LayerNorm
 layer and a learned per-head scale on the attention output. Blocks are pre-LN. GELU uses the tanh
 approximation (OFA: erf form; the erf form made the CPU train step ~1.7x slower).
 
+Switches from small-transformer speed runs (off by default, OFA has none of them): `qk_norm` (an
+RMSNorm over each head's query and key before the dot product, so attention logits stay bounded),
+`ffn_activation='relu2'` (squared ReLU instead of GELU) and `zero_init_out` (each attention's output
+projection and each FFN's second matrix start at zero, so every residual branch starts as the identity).
+
 Decoding cache (flax 'cache' collection, written only with `decode=True`):
 - self-attention: `cached_key`/`cached_value` [B, max_len, H, Dh], allocated by a first "prefill"
   call on a [B, max_len] input (its output is discarded), then updated one position per call at
@@ -119,6 +124,8 @@ class MultiHeadAttention(nn.Module):
     causal: bool = False
     cross: bool = False
     head_scale: bool = False
+    qk_norm: bool = False  # RMSNorm over head_dim on queries and keys (keys normed before caching)
+    out_init: Any = dense_init
     attention_dropout: float = 0.0
     deterministic: bool = True
     decode: bool = False
@@ -133,10 +140,15 @@ class MultiHeadAttention(nn.Module):
         if d_model % self.num_heads:
             raise ValueError(f"d_model {d_model} not divisible by num_heads {self.num_heads}")
         head_dim = d_model // self.num_heads
-        proj = lambda name: nn.DenseGeneral((self.num_heads, head_dim), kernel_init=dense_init,
-                                            dtype=self.dtype, param_dtype=self.param_dtype,
-                                            name=name)
-        q = proj("query")(x) * jnp.asarray(head_dim**-0.5, self.dtype)
+        def proj(name: str, t: jnp.ndarray) -> jnp.ndarray:
+            y = nn.DenseGeneral((self.num_heads, head_dim), kernel_init=dense_init, dtype=self.dtype,
+                                param_dtype=self.param_dtype, name=name)(t)
+            if self.qk_norm and name != "value":
+                y = nn.RMSNorm(epsilon=1e-6, dtype=self.dtype, param_dtype=self.param_dtype,
+                               name=f"{name}_norm")(y)
+            return y
+
+        q = proj("query", x) * jnp.asarray(head_dim**-0.5, self.dtype)
 
         stepping = False  # one-token call that reads/updates the self-attention cache
         if self.cross:
@@ -144,12 +156,12 @@ class MultiHeadAttention(nn.Module):
                 k = self.get_variable("cache", "cached_key")
                 v = self.get_variable("cache", "cached_value")
             else:
-                k, v = proj("key")(kv), proj("value")(kv)
+                k, v = proj("key", kv), proj("value", kv)
                 if self.decode:  # prefill: compute encoder K/V once
                     self.put_variable("cache", "cached_key", k)
                     self.put_variable("cache", "cached_value", v)
         else:
-            k, v = proj("key")(x), proj("value")(x)
+            k, v = proj("key", x), proj("value", x)
             if self.decode:
                 stepping = self.has_variable("cache", "cached_key")
                 ck = self.variable("cache", "cached_key", jnp.zeros, k.shape, k.dtype)
@@ -182,15 +194,21 @@ class MultiHeadAttention(nn.Module):
             scale = self.param("head_scale", nn.initializers.ones, (self.num_heads, 1),
                                self.param_dtype)
             out = out * scale.astype(self.dtype)
-        return nn.DenseGeneral(d_model, axis=(-2, -1), kernel_init=dense_init, dtype=self.dtype,
+        return nn.DenseGeneral(d_model, axis=(-2, -1), kernel_init=self.out_init, dtype=self.dtype,
                                param_dtype=self.param_dtype, name="out")(out)
 
 
+FFN_ACTIVATIONS = ("gelu", "relu2")
+
+
 class FeedForward(nn.Module):
-    """Dense -> GELU (tanh approximation; OFA uses the erf form) -> (NormFormer LN) -> Dense."""
+    """Dense -> GELU (tanh approximation; OFA uses the erf form) or squared ReLU -> (NormFormer LN)
+    -> Dense."""
 
     ffn_dim: int
     normformer: bool = False
+    activation: str = "gelu"
+    out_init: Any = dense_init
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 
@@ -198,10 +216,15 @@ class FeedForward(nn.Module):
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
         h = nn.Dense(self.ffn_dim, kernel_init=dense_init, dtype=self.dtype,
                      param_dtype=self.param_dtype, name="wi")(x)
-        h = nn.gelu(h, approximate=True)  # tanh form: ~2x cheaper than erf on CPU
+        if self.activation == "gelu":
+            h = nn.gelu(h, approximate=True)  # tanh form: ~2x cheaper than erf on CPU
+        elif self.activation == "relu2":
+            h = jnp.square(nn.relu(h))
+        else:
+            raise ValueError(f"model.ffn_activation {self.activation!r}: expected one of {FFN_ACTIVATIONS}")
         if self.normformer:
             h = layer_norm("hidden_ln", self.dtype, self.param_dtype)(h)
-        return nn.Dense(x.shape[-1], kernel_init=dense_init, dtype=self.dtype,
+        return nn.Dense(x.shape[-1], kernel_init=self.out_init, dtype=self.dtype,
                         param_dtype=self.param_dtype, name="wo")(h)
 
 
@@ -218,6 +241,9 @@ class _Block(nn.Module):
     def _dtypes(self) -> tuple[Any, Any]:
         return jnp.dtype(self.config.dtype), jnp.dtype(self.config.param_dtype)
 
+    def _out_init(self) -> Any:
+        return nn.initializers.zeros if self.config.get("zero_init_out", False) else dense_init
+
     def residual(self, x: jnp.ndarray, h: jnp.ndarray, drop_path_rate: Any) -> jnp.ndarray:
         h = nn.Dropout(self.config.dropout)(h, deterministic=self.deterministic)
         if not self.deterministic and not (isinstance(drop_path_rate, (int, float))
@@ -233,6 +259,7 @@ class _Block(nn.Module):
         c = self.config
         dtype, param_dtype = self._dtypes()
         return MultiHeadAttention(num_heads=c.num_heads, head_scale=c.normformer,
+                                  qk_norm=c.get("qk_norm", False), out_init=self._out_init(),
                                   attention_dropout=c.attention_dropout,
                                   deterministic=self.deterministic, dtype=dtype,
                                   param_dtype=param_dtype, name=name, **kw)
@@ -270,8 +297,8 @@ class _Block(nn.Module):
         c = self.config
         dtype, param_dtype = self._dtypes()
         h = layer_norm("ffn_ln", dtype, param_dtype)(x)
-        h = FeedForward(c.ffn_dim, normformer=c.normformer, dtype=dtype, param_dtype=param_dtype,
-                        name="ffn")(h)
+        h = FeedForward(c.ffn_dim, normformer=c.normformer, activation=c.get("ffn_activation", "gelu"),
+                        out_init=self._out_init(), dtype=dtype, param_dtype=param_dtype, name="ffn")(h)
         return self.residual(x, h, rate)
 
 

@@ -70,6 +70,9 @@ def _base() -> ml_collections.ConfigDict:
     c.candidate_head = False  # with region_heads: per cell, still a candidate after the prompt's dialogue?
     c.coord_channels = False  # CoordConv x/y input planes for the ResNet (models/resnet.py)
     c.rel_pos_bias = False  # OFA's per-layer relative-position bias tables (models/layers.py)
+    c.qk_norm = False  # RMSNorm on each head's queries and keys (models/layers.py)
+    c.ffn_activation = "gelu"  # 'gelu' (tanh form) | 'relu2' (squared ReLU)
+    c.zero_init_out = False  # attention output and FFN second matrices start at zero
     c.remat = False  # nn.remat each layer (policy nothing_saveable)
     c.scan = False  # nn.scan over layers (params get a leading layer axis)
     return c
