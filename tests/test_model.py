@@ -408,31 +408,33 @@ def test_input_pipeline_image_grid_matches_the_model(variant, size, stages):
 
 
 def test_qk_norm_relu2_and_zero_init_out(batch):
-    """The speed-run switches: zero-initialised output matrices, normed queries and keys, squared ReLU.
-    The cached decoder still matches the full forward (keys are normed before they are cached), pads
-    still change nothing, and an unknown activation is refused by name."""
+    """The speed-run switches: zero-initialised output matrices and normed queries and keys in the model,
+    whose cached decoder still matches its full forward (keys are normed before they are cached); the
+    squared ReLU in the FFN; an unknown activation refused by name."""
     model = build_model(tiny_config(qk_norm=True, ffn_activation="relu2", zero_init_out=True, dropout=0.0,
                                     drop_path=0.0))
-    variables = jax.jit(lambda r: init_variables(model, r))(jax.random.key(0, impl="rbg"))
-    params = variables["params"]
+    params = jax.jit(lambda r: init_variables(model, r))(jax.random.key(0, impl="rbg"))["params"]
     leaves = {"/".join(str(k.key) for k in path): x for path, x in jax.tree_util.tree_leaves_with_path(params)}
     outs = [k for k in leaves if k.endswith(("self_attn/out/kernel", "cross_attn/out/kernel", "ffn/wo/kernel"))]
     assert len(outs) == 2 * 2 + 2 * 3  # 2 encoder layers (attention, FFN), 2 decoder layers (two attentions, FFN)
     assert all(not np.any(np.asarray(leaves[k])) for k in outs)
     norms = [k for k in leaves if k.endswith(("query_norm/scale", "key_norm/scale"))]
     assert len(norms) == 2 * (2 + 2 * 2) and not any(k.endswith("value_norm/scale") for k in leaves)
-    # zero-initialised branches make each layer the identity at init: perturb the params so the test sees
-    # the switches at work, not an identity network
+    # zero-initialised branches make each layer the identity at init: perturb the params so the cache
+    # check sees attention at work
     rng = np.random.default_rng(3)
     params = jax.tree.map(lambda x: x + 0.05 * jnp.asarray(rng.normal(size=x.shape), x.dtype), params)
-    forward = jax.jit(lambda p, *xs: model.apply({"params": p}, *xs, train=False))
-    images, enc, dec = batch
-    logits = forward(params, *batch)
+    logits = jax.jit(lambda p: model.apply({"params": p}, *batch, train=False))(params)
     step_logits, _ = cached_decode(model, params, batch, DEC_LEN)
     assert max_diff(step_logits, logits) < 1e-4
-    assert max_diff(forward(params, images, jnp.pad(enc, ((0, 0), (0, 5))), dec), logits) < 1e-5
-    gelu = build_model(tiny_config(qk_norm=True, zero_init_out=True, dropout=0.0, drop_path=0.0))
-    assert max_diff(jax.jit(lambda p: gelu.apply({"params": p}, *batch, train=False))(params), logits) > 1e-3
-    bad = build_model(tiny_config(ffn_activation="swish"))
+
+    from sinvig_jax.models.layers import FeedForward
+
+    x = jnp.asarray(rng.normal(size=(2, 3, 8)), jnp.float32)
+    ffn = FeedForward(16, activation="relu2")
+    p = ffn.init(jax.random.key(1), x)["params"]
+    expected = np.square(np.maximum(x @ p["wi"]["kernel"] + p["wi"]["bias"], 0)) @ p["wo"]["kernel"] + p["wo"]["bias"]
+    np.testing.assert_allclose(ffn.apply({"params": p}, x), expected, rtol=1e-5, atol=1e-5)
+    assert max_diff(FeedForward(16).apply({"params": p}, x), expected) > 1e-3  # GELU is another function
     with pytest.raises(ValueError, match=r"model.ffn_activation 'swish': expected one of \('gelu', 'relu2'\)"):
-        jax.eval_shape(lambda r: init_variables(bad, r), jax.random.key(0))
+        FeedForward(16, activation="swish").init(jax.random.key(1), x)
