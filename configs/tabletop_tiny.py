@@ -59,9 +59,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.model.resnet_stem = "patch"
     # Three switches of small-transformer speed runs (twentieth session, BENCHMARKS.md): RMSNorm on each
     # head's queries and keys, squared ReLU in the FFNs, and the attention output and FFN second
-    # matrices zero at init. R0 learns faster early: val 35.3% at step 550 in both runs against 22-31%,
-    # 48.3 / 49.3% at 1100 against 42-46%; at the end val 51.0% (1700 fixed steps) and 50.0% (the
-    # budget's 1619), test 52.6 / 51.8%, against the earlier config's 43.3-52.3% and 45.8-52.4%.
+    # matrices zero at init. R0 learns faster early: val 32-35% at step 550 in three runs against
+    # 22-31%, 47-49% at 1100 against 42-46%; at the end val 51.0 / 45.3% (1700 fixed steps, seeds 0 / 1)
+    # and 50.0% (the budget's 1619), test 52.6 / 50.6 / 51.8% (mean 51.7), against the earlier config's
+    # six runs at val 43.3-52.3% (mean 47.8) and test 45.8-52.4% (mean 48.7).
     c.model.qk_norm = True
     c.model.ffn_activation = "relu2"
     c.model.zero_init_out = True
