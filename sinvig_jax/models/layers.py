@@ -140,15 +140,15 @@ class MultiHeadAttention(nn.Module):
         if d_model % self.num_heads:
             raise ValueError(f"d_model {d_model} not divisible by num_heads {self.num_heads}")
         head_dim = d_model // self.num_heads
-        def proj(name: str, t: jnp.ndarray) -> jnp.ndarray:
+        def proj(name: str, t: jnp.ndarray, norm: bool = False) -> jnp.ndarray:
             y = nn.DenseGeneral((self.num_heads, head_dim), kernel_init=dense_init, dtype=self.dtype,
                                 param_dtype=self.param_dtype, name=name)(t)
-            if self.qk_norm and name != "value":
+            if norm:
                 y = nn.RMSNorm(epsilon=1e-6, dtype=self.dtype, param_dtype=self.param_dtype,
                                name=f"{name}_norm")(y)
             return y
 
-        q = proj("query", x) * jnp.asarray(head_dim**-0.5, self.dtype)
+        q = proj("query", x, self.qk_norm) * jnp.asarray(head_dim**-0.5, self.dtype)
 
         stepping = False  # one-token call that reads/updates the self-attention cache
         if self.cross:
@@ -156,12 +156,12 @@ class MultiHeadAttention(nn.Module):
                 k = self.get_variable("cache", "cached_key")
                 v = self.get_variable("cache", "cached_value")
             else:
-                k, v = proj("key", kv), proj("value", kv)
+                k, v = proj("key", kv, self.qk_norm), proj("value", kv)
                 if self.decode:  # prefill: compute encoder K/V once
                     self.put_variable("cache", "cached_key", k)
                     self.put_variable("cache", "cached_value", v)
         else:
-            k, v = proj("key", x), proj("value", x)
+            k, v = proj("key", x, self.qk_norm), proj("value", x)
             if self.decode:
                 stepping = self.has_variable("cache", "cached_key")
                 ck = self.variable("cache", "cached_key", jnp.zeros, k.shape, k.dtype)
@@ -198,7 +198,10 @@ class MultiHeadAttention(nn.Module):
                                param_dtype=self.param_dtype, name="out")(out)
 
 
-FFN_ACTIVATIONS = ("gelu", "relu2")
+FFN_ACTIVATIONS = {
+    "gelu": lambda h: nn.gelu(h, approximate=True),  # tanh form: ~2x cheaper than erf on CPU
+    "relu2": lambda h: jnp.square(nn.relu(h)),
+}
 
 
 class FeedForward(nn.Module):
@@ -216,12 +219,9 @@ class FeedForward(nn.Module):
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
         h = nn.Dense(self.ffn_dim, kernel_init=dense_init, dtype=self.dtype,
                      param_dtype=self.param_dtype, name="wi")(x)
-        if self.activation == "gelu":
-            h = nn.gelu(h, approximate=True)  # tanh form: ~2x cheaper than erf on CPU
-        elif self.activation == "relu2":
-            h = jnp.square(nn.relu(h))
-        else:
-            raise ValueError(f"model.ffn_activation {self.activation!r}: expected one of {FFN_ACTIVATIONS}")
+        if self.activation not in FFN_ACTIVATIONS:
+            raise ValueError(f"model.ffn_activation {self.activation!r}: expected one of {tuple(FFN_ACTIVATIONS)}")
+        h = FFN_ACTIVATIONS[self.activation](h)
         if self.normformer:
             h = layer_norm("hidden_ln", self.dtype, self.param_dtype)(h)
         return nn.Dense(x.shape[-1], kernel_init=self.out_init, dtype=self.dtype,
