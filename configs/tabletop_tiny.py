@@ -94,7 +94,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # 42.3 / 35.0%; 3e-3 is worse than 2e-3 (one seed: test 39.8%, val 44.0%).
     c.optim.lr = 2e-3
     c.optim.schedule = "cosine"
-    c.optim.warmup_frac = 0.03
+    c.optim.warmup_frac = 0.015  # 72 steps of the 4800 cap, as 0.03 of the earlier 2400 (the budget keeps them)
     # Muon on the hidden matrices (optim.muon_dimension_numbers: attention, FFN, image projection and
     # ResNet convolutions; AdamW at optim.lr keeps embeddings, heads, norms and biases), at optax's
     # default rate 0.02 (fifteenth session, BENCHMARKS.md). Per step it learns much faster: at 1950
@@ -113,9 +113,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # machine runs drifts by up to 2x from hour to hour (0.42-0.85 s a step) and a cold start compiles
     # the six batch shapes for 4-6 min, so no fixed length keeps the 20 minutes. The run sets its own
     # from the measured pace instead (train.time_budget_s; process start-up and exit come on top), at
-    # most 2400 steps. `--config.train.time_budget_s=0 --config.train.total_steps=1700` is the fixed
-    # run of the fifteenth to eighteenth sessions.
-    c.train.total_steps = 2400
+    # most 4800 steps. The cap was 2400 until a fast hour (twenty-first session: 0.25-0.27 s a step)
+    # ran 3515 steps cold and 4000 (then the cap) warm inside the budget, val 60.3 / 61.3%, test 57.4 /
+    # 56.8%, against 45-51% and 51-53% for the 1350-1900 steps of slower hours (BENCHMARKS.md).
+    # `--config.train.time_budget_s=0 --config.train.total_steps=1700` is the fixed run of the
+    # fifteenth to twentieth sessions.
+    c.train.total_steps = 4800
     c.train.time_budget_s = 1150.0
     c.train.log_every = 25
     c.train.eval_every = 550
