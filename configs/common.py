@@ -66,6 +66,7 @@ def base_config() -> ml_collections.ConfigDict:
     # exact when K covers every image's objects, else train/region_cells_dropped says what is left out)
     c.train.region_cells = 0
     c.train.candidate_loss_weight = 1.0  # with model.candidate_head: weight of the candidate-cell loss
+    c.train.relation_loss_weight = 1.0  # with model.relation_head: weight of the rank + near losses
     # {task: weight} on that task's token losses (the others 1), e.g. {'guesser': 2.0}: more of each
     # update for a task without sampling more of its (longer) examples
     c.train.task_loss_weights = {}

@@ -317,6 +317,8 @@ def _make_example(record: rec_lib.Record, task: Task, k: int, image: np.ndarray,
 
 REGION_WORDS = 4  # word pieces kept per object in the region targets
 REGION_KEYS = ("region_words", "region_bins", "target_cell", "region_cands")  # batch fields with model.region_heads
+RELATION_KEYS = ("region_rank", "region_near")  # and with model.relation_head (`relation_targets`)
+RELATION_RANKS = 4  # ranks told apart by the relation head: 1st, 2nd, 3rd, 4th or later
 # Tasks whose prompt singles out the target (by dialogue or by region): they get a target_cell.
 POINTER_TASKS = (Task.GUESSER, Task.ORACLE_ANSWER, Task.ORACLE_REQUEST)
 # Tasks whose prompt holds the request and a dialogue prefix: they get that prefix's candidate cells.
@@ -433,6 +435,52 @@ def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
             "region_cands": np.full(n, -1, np.int32)}
 
 
+def relation_targets(record: rec_lib.Record, tok: tk.Tokenizer, owner: np.ndarray,
+                     max_words: int = REGION_WORDS) -> dict[str, np.ndarray]:
+    """Per grid cell, relations of its object (`owner`, from `cell_objects`) to the other objects,
+    from the boxes and labels alone (any detection annotation has them), for the relation head
+    (model.relation_head):
+
+      region_rank  int32 [grid*grid, 2]          the object's rank among the objects of its label,
+                                                 ordered by box centre x from the left and from the
+                                                 right, 0-based and capped at RELATION_RANKS - 1
+                                                 ("the second cup from the left"; ties by index);
+                                                 -1 where the cell holds no object or the record
+                                                 has no labels
+      region_near  int32 [grid*grid, max_words]  word pieces of the labels of the objects to which
+                                                 it is the nearest object of its label ("the cup
+                                                 near the bowl": box centres, ties by index; 0 =
+                                                 none / padding)
+    """
+    n = owner.shape[0]
+    rank = np.full((n, 2), -1, np.int32)
+    near = np.zeros((n, max_words), np.int32)
+    boxes = np.asarray(record.boxes, np.float64).reshape(-1, 4)
+    labels = [str(x).strip() for x in record.labels]
+    if len(labels) != len(boxes) or not len(boxes):
+        return {"region_rank": rank, "region_near": near}
+    centres = np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], -1)
+    obj_rank = np.zeros((len(boxes), 2), np.int64)
+    nearest_to: list[list[int]] = [[] for _ in boxes]  # object -> the objects it is the nearest of its label to
+    for label in set(labels):
+        same = [i for i, x in enumerate(labels) if x == label]
+        for r, i in enumerate(sorted(same, key=lambda i: (centres[i, 0], i))):
+            obj_rank[i] = min(r, RELATION_RANKS - 1), min(len(same) - 1 - r, RELATION_RANKS - 1)
+        for j in range(len(boxes)):  # landmark j: the nearest object of this label, j itself aside
+            pool = [i for i in same if i != j]
+            if pool:
+                d = np.hypot(*(centres[pool] - centres[j]).T)
+                nearest_to[pool[int(np.lexsort((pool, d))[0])]].append(j)
+    held = np.flatnonzero(owner >= 0)
+    rank[held] = obj_rank[owner[held]]
+    for cell in held:
+        ids: list[int] = []
+        for j in nearest_to[owner[cell]]:
+            ids += [t for t in tok.encode(labels[j]) if t not in ids] if labels[j] else []
+        near[cell, : min(len(ids), max_words)] = ids[:max_words]
+    return {"region_rank": rank, "region_near": near}
+
+
 def _with_regions(examples: list[dict[str, np.ndarray]], record: rec_lib.Record, tok: tk.Tokenizer,
                   config) -> list[dict[str, np.ndarray]]:
     """Adds `region_targets` to each example when the model has region heads (target_cell -1 for
@@ -443,6 +491,8 @@ def _with_regions(examples: list[dict[str, np.ndarray]], record: rec_lib.Record,
         grid = image_grid(config.model)
         owner = cell_objects(record, grid)
         regions = region_targets(record, tok, grid, owner=owner)
+        if config.model.get("relation_head", False):
+            regions.update(relation_targets(record, tok, owner))
         for ex in examples:
             ex.update(regions)
             task = TASKS[int(ex["task_id"])]

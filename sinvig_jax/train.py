@@ -34,7 +34,7 @@ from jax.sharding import PartitionSpec as P
 
 from sinvig_jax import checkpoint as ckpt_lib
 from sinvig_jax import config_lib, optim, setup_cli_logging
-from sinvig_jax.input_pipeline import REGION_KEYS, TASKS  # task_id in batches indexes TASKS
+from sinvig_jax.input_pipeline import REGION_KEYS, RELATION_KEYS, TASKS  # task_id in batches indexes TASKS
 from sinvig_jax.metric_writers import MetricWriter
 from sinvig_jax.models import build_model
 from sinvig_jax.models.sharding import param_partition_specs
@@ -126,6 +126,47 @@ def cross_entropy(logits: jax.Array, targets: jax.Array, weights: jax.Array, lab
     return loss, correct
 
 
+def bag_of_words_loss(logits: jax.Array, words: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Per cell with words (`words` int32 [B,N,P], 0 = none), the cross-entropy of `logits` [B,N,V]
+    against the uniform distribution over its word pieces, averaged over those cells; and how often
+    the argmax is one of them."""
+    logp = jax.nn.log_softmax(logits.astype(jnp.float32), -1)  # [B,N,V]
+    wmask = (words > 0).astype(jnp.float32)  # [B,N,P]
+    picked = jnp.take_along_axis(logp, words, axis=-1) * wmask
+    count = wmask.sum(-1)
+    has_words = (count > 0).astype(jnp.float32)
+    den = jnp.maximum(has_words.sum(), 1.0)
+    loss = (-(picked.sum(-1) / jnp.maximum(count, 1.0)) * has_words).sum() / den
+    top = jnp.argmax(logits, -1)[..., None]
+    return loss, ((top == words).any(-1) * has_words).sum() / den
+
+
+def relation_losses(rank_logits: jax.Array, near_logits: jax.Array, rank: jax.Array, near: jax.Array
+                    ) -> dict[str, jax.Array]:
+    """The relation head (EncoderDecoder.relation_logits) against `relation_targets` of the same cells:
+    the rank cross-entropy (left and right) over the cells with an object and its accuracy; the
+    bag-of-words loss of the near head over the cells that are nearest to something, and its accuracy."""
+    rmask = (rank >= 0).astype(jnp.float32)  # [B,N,2]
+    ce = optax.softmax_cross_entropy_with_integer_labels(rank_logits.astype(jnp.float32), jnp.maximum(rank, 0))
+    den = jnp.maximum(rmask.sum(), 1.0)
+    rank_acc = ((jnp.argmax(rank_logits, -1) == rank) * rmask).sum() / den
+    near_loss, near_acc = bag_of_words_loss(near_logits, near)
+    return {"rank_loss": (ce * rmask).sum() / den, "rank_acc": rank_acc, "near_loss": near_loss, "near_acc": near_acc}
+
+
+def relation_cell_targets(batch: dict[str, jax.Array], cells: jax.Array | None) -> tuple[jax.Array, jax.Array]:
+    """The relation head's targets (region_rank, region_near) on the cells the region heads score
+    (`region_cell_targets`' cells; None: the whole grid); the cells it padded with are empty there,
+    so their ranks are -1 and their near words 0 as well."""
+    rank, near = batch["region_rank"], batch["region_near"]
+    if cells is None:
+        return rank, near
+    occupied = (batch["region_words"] > 0).any(-1) | (batch["region_bins"] >= 0).any(-1)
+    keep = jnp.take_along_axis(occupied, cells, axis=-1)[..., None]
+    return (jnp.where(keep, jnp.take_along_axis(rank, cells[..., None], axis=1), -1),
+            jnp.where(keep, jnp.take_along_axis(near, cells[..., None], axis=1), 0))
+
+
 def region_losses(word_logits: jax.Array, bin_logits: jax.Array, target_logits: jax.Array, words: jax.Array,
                   bins: jax.Array, target_cell: jax.Array, bin_sigma: float) -> dict[str, jax.Array]:
     """Mean losses of the dense grounding heads (EncoderDecoder.region_logits) on `region_targets`.
@@ -139,15 +180,7 @@ def region_losses(word_logits: jax.Array, bin_logits: jax.Array, target_logits: 
     accuracy and `target_n`, the number of examples with a pointer target (at 0 the target
     metrics are 0 and mean nothing: `region_log_row` leaves them out).
     """
-    logp = jax.nn.log_softmax(word_logits.astype(jnp.float32), -1)  # [B,N,V]
-    wmask = (words > 0).astype(jnp.float32)  # [B,N,P]
-    picked = jnp.take_along_axis(logp, words, axis=-1) * wmask
-    count = wmask.sum(-1)
-    has_words = (count > 0).astype(jnp.float32)
-    word_loss = (-(picked.sum(-1) / jnp.maximum(count, 1.0)) * has_words).sum() / jnp.maximum(has_words.sum(), 1.0)
-    top = jnp.argmax(word_logits, -1)[..., None]
-    word_acc = ((top == words).any(-1) * has_words).sum() / jnp.maximum(has_words.sum(), 1.0)
-
+    word_loss, word_acc = bag_of_words_loss(word_logits, words)
     num_bins = bin_logits.shape[-1]
     bmask = (bins >= 0).astype(jnp.float32)  # [B,N,4]
     t = jnp.maximum(bins, 0)
@@ -230,12 +263,14 @@ def region_cell_targets(batch: dict[str, jax.Array], region_cells: int
 
 def loss_terms(outputs: Any, batch: dict[str, jax.Array], region_words: jax.Array | None,
                region_bins: jax.Array | None, *, label_smoothing: float, bin_sigma: float, regions: bool,
-               cand_head: bool, task_scale: jax.Array | None = None
+               cand_head: bool, task_scale: jax.Array | None = None,
+               relations: tuple[jax.Array, jax.Array] | None = None
                ) -> tuple[dict[str, jax.Array], jax.Array, jax.Array, dict[str, jax.Array]]:
     """The train step's loss terms from the model's outputs (the logits, or with `regions` the tuple of
-    `forward_with_regions`): ({'token'[, 'word', 'box', 'target'[, 'cand']]} unweighted means,
-    per-token loss [B,T], per-token correctness [B,T], the region heads' metrics).
-    `region_words` / `region_bins` are the targets of the cells the heads scored (`region_cell_targets`).
+    `forward_with_regions`): ({'token'[, 'word', 'box', 'target'[, 'cand'][, 'rank', 'near']]}
+    unweighted means, per-token loss [B,T], per-token correctness [B,T], the region heads' metrics).
+    `region_words` / `region_bins` are the targets of the cells the heads scored (`region_cell_targets`),
+    `relations` (with model.relation_head) the relation head's on those cells (`relation_cell_targets`).
     `task_scale` ([len(TASKS)], `task_loss_scale`) multiplies each example's token losses by its task's
     weight in the 'token' term, still divided by the batch's token count; None = all 1."""
     targets = batch["dec_targets"]
@@ -251,6 +286,9 @@ def loss_terms(outputs: Any, batch: dict[str, jax.Array], region_words: jax.Arra
         if cand_head:
             aux.update(candidate_loss(outputs[4], batch["region_cands"]))
             terms["cand"] = aux["cand_loss"]
+        if relations is not None:
+            aux.update(relation_losses(*outputs[-2:], *relations))
+            terms.update(rank=aux["rank_loss"], near=aux["near_loss"])
     return terms, tok_loss, correct, aux
 
 
@@ -278,6 +316,8 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
     region_weight = float(config.train.get("region_loss_weight", 1.0))
     cand_head = regions and bool(config.model.get("candidate_head", False))
     cand_weight = float(config.train.get("candidate_loss_weight", 1.0))
+    rel_head = regions and bool(config.model.get("relation_head", False))
+    rel_weight = float(config.train.get("relation_loss_weight", 1.0))
     region_cells = int(config.train.get("region_cells", 0))
     task_scale = task_loss_scale(config)  # a constant of the step: another weight compiles anew
     task_scale = None if task_scale is None else jnp.asarray(task_scale)
@@ -286,7 +326,7 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
 
     # the loss: the token loss plus the weighted region heads' terms (`loss_terms`)
     term_weights = {"token": 1.0, "word": region_weight, "box": region_weight, "target": region_weight,
-                    "cand": cand_weight}
+                    "cand": cand_weight, "rank": rel_weight, "near": rel_weight}
 
     def train_step(state: TrainState, batch: dict[str, jax.Array], hp: dict[str, jax.Array] | None = None
                    ) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -297,6 +337,7 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
         weights = (batch["dec_targets"] > 0).astype(jnp.float32)
         cells, region_words, region_bins, dropped = (region_cell_targets(batch, region_cells) if regions
                                                      else (None, None, None, None))
+        relations = relation_cell_targets(batch, cells) if rel_head else None
 
         def loss_fn(params):
             variables = {"params": params}
@@ -310,7 +351,7 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
             outputs, new_vars = out if mutable else (out, {})
             terms, tok_loss, correct, aux = loss_terms(
                 outputs, batch, region_words, region_bins, label_smoothing=label_smoothing, bin_sigma=bin_sigma,
-                regions=regions, cand_head=cand_head, task_scale=task_scale)
+                regions=regions, cand_head=cand_head, task_scale=task_scale, relations=relations)
             loss = sum(term_weights[k] * v for k, v in terms.items())
             return loss, (tok_loss, correct, new_vars.get("batch_stats", state.batch_stats), aux)
 
@@ -547,7 +588,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     shardings = state_shardings(abstract, mesh)
     bsharding = batch_sharding(mesh)
     batch_keys = ("image", "enc_tokens", "dec_inputs", "dec_targets", "task_id") + (
-        REGION_KEYS if config.model.get("region_heads", False) else ())
+        REGION_KEYS if config.model.get("region_heads", False) else ()) + (
+        RELATION_KEYS if config.model.get("region_heads", False) and config.model.get("relation_head", False) else ())
 
     # -- checkpoints: resume automatically -------------------------------------------------------------
     ckpt = ckpt_lib.Checkpointer(workdir, keep=config.train.keep_ckpts,

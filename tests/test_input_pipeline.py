@@ -578,6 +578,52 @@ def test_region_targets_are_added_only_with_region_heads(tokenizer):
     assert by_task == {Task.GUESSER: 2 * 4 + 2, Task.CAPTION: -1}
 
 
+def test_relation_targets_rank_each_label_and_name_what_each_object_is_nearest_to(tokenizer):
+    # a 48x16 image on a 4x4 grid (cells 12x4 px): cups centred at (4, 2), (20, 10), (40, 2) and a
+    # bowl at (26, 14), each in its own cell
+    boxes = [[2, 1, 6, 3], [18, 9, 22, 11], [38, 1, 42, 3], [24, 13, 28, 15]]
+    rec = _record(image=_png(48, 16), width=48, height=16, boxes=boxes, labels=["cup", "cup", "cup", "bowl"],
+                  target=1)
+    owner = ip.cell_objects(rec, 4)
+    cells = [int(np.flatnonzero(owner == i)[0]) for i in range(4)]
+    t = ip.relation_targets(rec, tokenizer, owner)
+    assert t["region_rank"].shape == (16, 2) and t["region_near"].shape == (16, ip.REGION_WORDS)
+    assert [t["region_rank"][c].tolist() for c in cells] == [[0, 2], [1, 1], [2, 0], [0, 0]]
+    empty = np.setdiff1d(np.arange(16), cells)
+    assert (t["region_rank"][empty] == -1).all() and (t["region_near"][empty] == 0).all()
+    near = lambda i: sorted(int(x) for x in t["region_near"][cells[i]] if x)  # noqa: E731
+    cup, bowl = tokenizer.encode("cup"), tokenizer.encode("bowl")
+    # the middle cup is the nearest cup to the bowl (7.2 px against 18.4 and 25.1) and to the right
+    # cup (21.5 against 36); the left cup is the nearest cup to the middle one (17.9 against 21.5);
+    # the right cup is nearest to nothing; the only bowl is the nearest bowl to every cup
+    assert near(1) == sorted(set(bowl + cup)) and near(0) == sorted(cup) and near(2) == []
+    assert near(3) == sorted(cup)
+    # the fourth and later of a label share the last rank (centres x 4, 16, 28, 40, 44, one cell each)
+    xy = [(4, 2), (16, 6), (28, 10), (40, 14), (44, 2)]
+    many = _record(image=_png(48, 16), width=48, height=16, boxes=[[x - 2, y - 1, x + 2, y + 1] for x, y in xy],
+                   labels=["cup"] * 5, target=0)
+    ranks = ip.relation_targets(many, tokenizer, ip.cell_objects(many, 4))["region_rank"]
+    assert sorted(map(tuple, ranks[ranks[:, 0] >= 0].tolist())) == [(0, 3), (1, 3), (2, 2), (3, 0), (3, 1)]
+    # a mirrored record swaps the ranks from the left and from the right
+    flip = ip.hflip_record(rec)
+    tf = ip.relation_targets(flip, tokenizer, ip.cell_objects(flip, 4))["region_rank"]
+    assert sorted(map(tuple, tf[tf[:, 0] >= 0].tolist())) == sorted(
+        (b, a) for a, b in t["region_rank"][cells].tolist())
+    # no labels: nothing to rank or name
+    bare = _record(labels=[])
+    tb = ip.relation_targets(bare, tokenizer, ip.cell_objects(bare, 2))
+    assert (tb["region_rank"] == -1).all() and (tb["region_near"] == 0).all()
+    # in examples only with model.relation_head (and the region heads)
+    c = _config(".", {"a": 1.0}, tasks={"guesser": 1.0})
+    c.model.resnet_stages = 2  # 32 px: a 4x4 grid
+    c.model.region_heads = True
+    assert "region_rank" not in ip.sample_example(rec, tokenizer, c, np.random.default_rng(0))
+    c.model.relation_head = True
+    ex = ip.sample_example(rec, tokenizer, c, np.random.default_rng(0))
+    np.testing.assert_array_equal(ex["region_rank"], t["region_rank"])
+    np.testing.assert_array_equal(ex["region_near"], t["region_near"])
+
+
 # -- horizontal flips ----------------------------------------------------------------------------
 def test_mirror_text_swaps_sides_only():
     assert ip.mirror_text("is it the one on the left?") == "is it the one on the right?"

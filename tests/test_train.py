@@ -12,8 +12,9 @@ import pytest
 from jax.sharding import NamedSharding
 
 from configs import common
+from sinvig_jax import input_pipeline as ip
 from sinvig_jax import optim, train
-from sinvig_jax.models import build_model, get_model_config
+from sinvig_jax.models import build_model, encdec, get_model_config
 from tests.conftest import persistent_compile_cache
 
 pytestmark = pytest.mark.skipif(jax.device_count() < 8, reason="needs 8 (fake) devices: see tests/conftest.py")
@@ -404,6 +405,28 @@ def test_candidate_loss_on_crafted_logits():
     assert float(out["cand_n"]) == 5.0
 
 
+def test_relation_losses_and_their_cells_on_crafted_targets():
+    # one example, three cells: cell 0 ranks (1st, 3rd), cell 1 holds no object, cell 2 ranks (2nd, 1st)
+    rank = jnp.array([[[0, 2], [-1, -1], [1, 0]]], jnp.int32)
+    rank_logits = jnp.zeros((1, 3, 2, 4)).at[0, 0, 0, 0].set(5.0).at[0, 2, :, 3].set(5.0)  # 1 of 4 right
+    near = jnp.array([[[7, 0], [0, 0], [0, 0]]], jnp.int32)  # only cell 0 is nearest to something
+    near_logits = jnp.zeros((1, 3, 10)).at[0, 0, 7].set(2.0)
+    out = train.relation_losses(rank_logits, near_logits, rank, near)
+    lse = np.log(np.exp(5.0) + 3)
+    expected = ((lse - 5.0) + np.log(4.0) + lse + lse) / 4  # cell 0 left and right, cell 2 left and right
+    np.testing.assert_allclose(float(out["rank_loss"]), expected, rtol=1e-5)
+    np.testing.assert_allclose(float(out["rank_acc"]), 1 / 4)
+    np.testing.assert_allclose(float(out["near_loss"]), np.log(np.exp(2.0) + 9) - 2.0, rtol=1e-5)
+    assert float(out["near_acc"]) == 1.0
+    # on the region heads' cells: a padding cell (empty) gets no targets whatever it holds
+    batch = {"region_rank": rank, "region_near": near, "region_words": jnp.array([[[5], [0], [6]]]),
+             "region_bins": jnp.array([[[1, 1, 2, 2], [-1] * 4, [3, 3, 4, 4]]])}
+    r, n = train.relation_cell_targets(batch, jnp.array([[2, 0, 1]], jnp.int32))
+    assert r.tolist() == [[[1, 0], [0, 2], [-1, -1]]] and n.tolist() == [[[0, 0], [7, 0], [0, 0]]]
+    r_all, _ = train.relation_cell_targets(batch, None)
+    assert r_all is rank
+
+
 def test_region_log_row_leaves_out_metrics_a_batch_did_not_measure():
     m = {"loss": 3.0, "region_word_acc": 0.9, "region_box_loss": 4.0, "region_target_acc": 0.0,
          "region_target_loss": 0.0, "region_target_n": 0.0, "region_cand_acc": 0.75, "region_cand_loss": 0.3,
@@ -420,10 +443,11 @@ def test_region_heads_train_and_leave_inference_unchanged():
     config = tiny_config(data=1, fsdp=1)
     config.model.region_heads = True
     config.model.candidate_head = True
+    config.model.relation_head = True
     model = build_model(config.model)
     tx, schedule = optim.make_optimizer(config.optim, 10)
     state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))
-    assert "region_box_proj" in state.params and "region_cand_proj" in state.params
+    assert {"region_box_proj", "region_cand_proj", "region_rank_proj", "region_near_proj"} <= set(state.params)
     batch = next(synthetic_batches(1))
     grid = 16 // 8
     rng = np.random.default_rng(0)
@@ -431,11 +455,13 @@ def test_region_heads_train_and_leave_inference_unchanged():
     batch["region_bins"] = rng.integers(-1, 1000, (8, grid * grid, 4)).astype(np.int32)
     batch["target_cell"] = rng.integers(-1, grid * grid, 8).astype(np.int32)
     batch["region_cands"] = rng.integers(-1, 2, (8, grid * grid)).astype(np.int32)
+    batch["region_rank"] = rng.integers(-1, ip.RELATION_RANKS, (8, grid * grid, 2)).astype(np.int32)
+    batch["region_near"] = rng.integers(0, 1104, (8, grid * grid, 4)).astype(np.int32)
     step = jax.jit(train.make_train_step(model, tx, schedule, config))
     new, m = step(*step(state, batch)[:1], batch)  # two steps: the schedule's lr is 0 at step 0
     assert np.isfinite(float(m["loss"]))
-    assert min(float(m[f"region_{k}_loss"]) for k in ("word", "box", "target", "cand")) > 0
-    for head in ("region_box_proj", "region_cand_proj"):  # the heads are trained
+    assert min(float(m[f"region_{k}_loss"]) for k in ("word", "box", "target", "cand", "rank", "near")) > 0
+    for head in ("region_box_proj", "region_cand_proj", "region_rank_proj", "region_near_proj"):  # trained
         assert np.abs(np.asarray(new.params[head]["kernel"]) - np.asarray(state.params[head]["kernel"])).max() > 0
     # the plain forward (inference) is the same model: same logits as forward_with_regions
     args = (batch["image"], batch["enc_tokens"], batch["dec_inputs"])
@@ -443,13 +469,17 @@ def test_region_heads_train_and_leave_inference_unchanged():
     regions = jax.jit(lambda p, *a, cells=None: model.apply({"params": p}, *a, method=model.forward_with_regions,
                                                             region_cells=cells))
     plain = jax.jit(lambda p, *a: model.apply({"params": p}, *a))(new.params, *args)
-    logits, words, bins, target, cand = regions(new.params, *args)
+    logits, words, bins, target, cand, rank, near = regions(new.params, *args)
     np.testing.assert_allclose(np.asarray(plain), np.asarray(logits), rtol=1e-5, atol=1e-5)
     assert words.shape == (8, grid * grid, 1104) and bins.shape == (8, grid * grid, 4, 1000)
     assert target.shape == (8, grid * grid) and cand.shape == (8, grid * grid)
+    assert encdec.RELATION_RANKS == ip.RELATION_RANKS  # the model keeps its own copy (no data-stack import)
+    assert rank.shape == (8, grid * grid, 2, ip.RELATION_RANKS) and near.shape == (8, grid * grid, 1104)
     # on chosen cells (train.region_cells): those cells' word and box logits, the pointer over all
     cells = jnp.array([[3, 0]] * 8, jnp.int32)
-    _, w2, b2, t2, _ = regions(new.params, *args, cells=cells)
+    _, w2, b2, t2, _, r2, n2 = regions(new.params, *args, cells=cells)
+    np.testing.assert_allclose(np.asarray(r2), np.asarray(rank)[:, [3, 0]], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(n2), np.asarray(near)[:, [3, 0]], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(w2), np.asarray(words)[:, [3, 0]], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(b2), np.asarray(bins)[:, [3, 0]], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(t2), np.asarray(target), rtol=1e-5, atol=1e-5)

@@ -43,6 +43,7 @@ from sinvig_jax.models.resnet import ResNet, resnet_stride
 
 PAD_ID = 0  # as sinvig_jax.tokenizer.PAD_ID / BIN_OFFSET / NUM_BINS (kept local: models do not
 BIN_OFFSET, NUM_BINS = 4, 1000  # import the data stack)
+RELATION_RANKS = 4  # as sinvig_jax.input_pipeline.RELATION_RANKS
 pos_init = nn.initializers.normal(stddev=0.02)
 
 
@@ -259,6 +260,11 @@ class EncoderDecoder(nn.Module):
             self.region_target_proj = nn.Dense(1, dtype=dtype, param_dtype=param_dtype, name="region_target_proj")
             if c.get("candidate_head", False):
                 self.region_cand_proj = nn.Dense(1, dtype=dtype, param_dtype=param_dtype, name="region_cand_proj")
+            if c.get("relation_head", False):
+                self.region_rank_proj = nn.Dense(2 * RELATION_RANKS, dtype=dtype, param_dtype=param_dtype,
+                                                 name="region_rank_proj")
+                self.region_near_proj = nn.Dense(c.d_model, dtype=dtype, param_dtype=param_dtype,
+                                                 name="region_near_proj")
 
     def encode(self, images: jnp.ndarray, enc_tokens: jnp.ndarray, *, train: bool = False
                ) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -291,6 +297,8 @@ class EncoderDecoder(nn.Module):
             self.region_logits(enc_out, images.shape[1])  # create the heads' params at init
             if self.config.get("candidate_head", False):
                 self.candidate_logits(enc_out, images.shape[1])
+            if self.config.get("relation_head", False):
+                self.relation_logits(enc_out, images.shape[1])
         return self.decode(dec_inputs, enc_out, enc_mask, train=train)
 
     def region_logits(self, enc_out: jnp.ndarray, image_size: int, cells: jnp.ndarray | None = None
@@ -330,6 +338,24 @@ class EncoderDecoder(nn.Module):
         predictor need too."""
         return self.region_cand_proj(self._image_tokens(enc_out, image_size))[..., 0].astype(jnp.float32)
 
+    def relation_logits(self, enc_out: jnp.ndarray, image_size: int, cells: jnp.ndarray | None = None
+                        ) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """Relation head (config.relation_head, with region_heads; training only), on the grid cells or on
+        `cells` [B, K] as `region_logits`: (rank_logits float32 [B, K, 2, RELATION_RANKS], the rank of
+        the cell's object among the objects of its label from the left and from the right; near_logits
+        float32 [B, K, V] over the tied vocabulary, the labels of the objects it is the nearest of its
+        label to). What the ordinal and proximity clues ("the second cup from the left", "the cup near
+        the bowl") ask of a cell, as a property of the cell that the prompt's words can then select,
+        as the word head does for colours and categories (input_pipeline.relation_targets)."""
+        img = self._image_tokens(enc_out, image_size)
+        if cells is not None:
+            img = jnp.take_along_axis(img, cells[..., None], axis=1)
+        b, n, _ = img.shape
+        rank = self.region_rank_proj(img).reshape(b, n, 2, RELATION_RANKS).astype(jnp.float32)
+        embedding = self.token_embed.embedding.astype(img.dtype)
+        near = jnp.einsum("bnd,vd->bnv", self.region_near_proj(img), embedding, preferred_element_type=jnp.float32)
+        return rank, near
+
     def _image_tokens(self, enc_out: jnp.ndarray, image_size: int) -> jnp.ndarray:
         """The encoder outputs of the image grid (they come first, row-major)."""
         return enc_out[:, :(image_size // resnet_stride(self.config.resnet_stages)) ** 2]
@@ -339,11 +365,13 @@ class EncoderDecoder(nn.Module):
                              ) -> tuple[jnp.ndarray, ...]:
         """`__call__` plus `region_logits` (on `region_cells` if given) from the same encoder pass:
         (logits, word_logits, bin_logits, target_logits), then candidate_logits with
-        config.candidate_head."""
+        config.candidate_head, then relation_logits (on `region_cells`) with config.relation_head."""
         enc_out, enc_mask = self.encode(images, enc_tokens, train=train)
         cands = (self.candidate_logits(enc_out, images.shape[1]),) if self.config.get("candidate_head", False) else ()
+        rels = (self.relation_logits(enc_out, images.shape[1], region_cells)
+                if self.config.get("relation_head", False) else ())
         return (self.decode(dec_inputs, enc_out, enc_mask, train=train),
-                *self.region_logits(enc_out, images.shape[1], region_cells), *cands)
+                *self.region_logits(enc_out, images.shape[1], region_cells), *cands, *rels)
 
 
 def build_model(model_config: ml_collections.ConfigDict) -> EncoderDecoder:

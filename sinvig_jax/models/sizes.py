@@ -68,6 +68,7 @@ def _base() -> ml_collections.ConfigDict:
     c.image_pos = "learned"  # 'learned' | 'bins': image grid positions start as location tokens (encdec.py)
     c.region_heads = False  # dense grounding heads on the image tokens, trained by train.region_loss_weight
     c.candidate_head = False  # with region_heads: per cell, still a candidate after the prompt's dialogue?
+    c.relation_head = False  # with region_heads: per cell, its rank among its label's objects and what it is nearest to
     c.coord_channels = False  # CoordConv x/y input planes for the ResNet (models/resnet.py)
     c.rel_pos_bias = False  # OFA's per-layer relative-position bias tables (models/layers.py)
     c.qk_norm = False  # RMSNorm on each head's queries and keys (models/layers.py)
