@@ -29,7 +29,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from sinvig_jax import config_lib, optim, train
-from sinvig_jax.input_pipeline import REGION_WORDS, image_grid
+from sinvig_jax.input_pipeline import REGION_WORDS, RELATION_RANKS, image_grid
 from sinvig_jax.models import build_model
 
 
@@ -70,6 +70,11 @@ def synthetic_batch(m, bs: int, enc_len: int, dec_len: int, seed: int = 0) -> di
         batch["target_cell"] = rng.integers(0, n, bs).astype(np.int32)
         if m.get("candidate_head", False):  # 1 / 0 = still a candidate or not, -1 = no object in the cell
             batch["region_cands"] = np.where(objects, rng.integers(0, 2, (bs, n)), -1).astype(np.int32)
+        if m.get("relation_head", False):  # ranks 0-3 and the labels it is nearest to (relation_targets)
+            batch["region_rank"] = np.where(objects[..., None], rng.integers(0, RELATION_RANKS, (bs, n, 2)),
+                                            -1).astype(np.int32)
+            batch["region_near"] = np.where(objects[..., None], rng.integers(4, V, (bs, n, REGION_WORDS)),
+                                            0).astype(np.int32)
     return batch
 
 

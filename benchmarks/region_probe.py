@@ -15,6 +15,9 @@ task, over --max_examples examples of --split (teacher-forced forward, no decodi
   one_left     examples whose true set is a single object, and whose predicted set has exactly one
                member (so it could tell the stop predictor "clear"): rate among those, and the rate
                of a predicted single member among examples with several true candidates
+  rank_acc     (model.relation_head) ranks from the left and from the right, of cells with an
+               object, that the rank head's argmax gets right
+  near_acc     cells nearest to something whose near head's argmax is one of those labels' pieces
 
 Prints a markdown table; --out writes the numbers as JSON.
 """
@@ -34,8 +37,10 @@ from benchmarks.image_use import eval_arguments, load_probe  # noqa: E402
 from sinvig_jax.input_pipeline import TASKS  # noqa: E402
 
 
-def region_scores(words: np.ndarray, targets: np.ndarray, cands: np.ndarray | None, batch: dict) -> dict:
-    """Per-example sums for one batch (numpy): {name: float [B]} of hits and counts."""
+def region_scores(words: np.ndarray, targets: np.ndarray, cands: np.ndarray | None, batch: dict,
+                  relations: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """Per-example sums for one batch (numpy): {name: float [B]} of hits and counts. `relations`: the
+    relation head's (rank, near) logits over the grid, or None."""
     wmask = batch["region_words"] > 0
     has = wmask.any(-1)
     top = words.argmax(-1)[..., None]
@@ -58,6 +63,15 @@ def region_scores(words: np.ndarray, targets: np.ndarray, cands: np.ndarray | No
         out["one_true"], out["one_true_pred_one"] = true_one.astype(float), (true_one & pred_one).astype(float)
         many = rows & ((lab > 0).sum(-1) > 1)
         out["many_true"], out["many_true_pred_one"] = many.astype(float), (many & pred_one).astype(float)
+    if relations is not None:
+        rank, near = relations
+        lab = batch["region_rank"]
+        m = lab >= 0
+        out["rank_n"], out["rank_hit"] = m.sum((1, 2)).astype(float), ((rank.argmax(-1) == lab) & m).sum((1, 2))
+        nmask = batch["region_near"] > 0
+        top = near.argmax(-1)[..., None]
+        out["near_n"] = nmask.any(-1).sum(-1).astype(float)
+        out["near_hit"] = ((top == batch["region_near"]) & nmask).any(-1).sum(-1).astype(float)
     return out
 
 
@@ -72,17 +86,18 @@ def main(argv=None) -> dict[str, dict[str, float]]:
 
     config, variables, step, model, batches = load_probe(a, check)
     with_cands = bool(config.model.get("candidate_head", False))
+    with_rels = bool(config.model.get("relation_head", False))
 
     @jax.jit
     def heads(variables, image, enc_tokens, dec_inputs):
         out = model.apply(variables, image, enc_tokens, dec_inputs, method=model.forward_with_regions)
-        return out[1], out[3], (out[4] if with_cands else None)
+        return out[1], out[3], (out[4] if with_cands else None), (out[-2:] if with_rels else None)
 
     sums: dict[str, dict[str, float]] = {}
     for batch in batches:
-        words, targets, cands = jax.device_get(heads(variables, batch["image"], batch["enc_tokens"],
-                                                     batch["dec_inputs"]))
-        scores = region_scores(words, targets, cands, batch)
+        words, targets, cands, rels = jax.device_get(heads(variables, batch["image"], batch["enc_tokens"],
+                                                           batch["dec_inputs"]))
+        scores = region_scores(words, targets, cands, batch, rels)
         for t in np.unique(batch["task_id"][batch["valid"]]):
             rows = batch["valid"] & (batch["task_id"] == t)
             acc = sums.setdefault(TASKS[int(t)].value, {"examples": 0.0})
@@ -95,10 +110,11 @@ def main(argv=None) -> dict[str, dict[str, float]]:
                     "pointer_acc": ratio(s, "ptr_hit", "ptr_n"), "cand_acc": ratio(s, "cand_hit", "cand_n"),
                     "cand_exact": ratio(s, "exact", "rows"),
                     "one_left_pred_one": ratio(s, "one_true_pred_one", "one_true"),
-                    "several_left_pred_one": ratio(s, "many_true_pred_one", "many_true")}
+                    "several_left_pred_one": ratio(s, "many_true_pred_one", "many_true"),
+                    "rank_acc": ratio(s, "rank_hit", "rank_n"), "near_acc": ratio(s, "near_hit", "near_n")}
              for task, s in sorted(sums.items())}
     cols = ["examples", "word_acc", "pointer_acc", "cand_acc", "cand_exact", "one_left_pred_one",
-            "several_left_pred_one"]
+            "several_left_pred_one"] + (["rank_acc", "near_acc"] if with_rels else [])
     print(f"region heads of {a.checkpoint} (step {step}) on {a.split}:\n")
     print("| task | " + " | ".join(cols) + " |")
     print("|---" * (len(cols) + 1) + "|")
