@@ -9,6 +9,8 @@ task, over --max_examples examples of --split (teacher-forced forward, no decodi
 
   word_acc     cells with an object whose argmax word piece is one of its description's
   pointer_acc  examples with a target cell (guesser, oracle) whose pointer argmax is that cell
+  pointer_box  of those, the box head's argmax box at the pointer's argmax cell with IoU > 0.5 to the
+               target box: a Guesser that reads its box off the encoder, to set beside the decoded one
   cand_acc     labelled cells (cell has an object, the record carries candidate sets) whose
                candidate logit has the right sign
   cand_exact   examples whose every labelled cell is right
@@ -34,13 +36,16 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.image_use import eval_arguments, load_probe  # noqa: E402
+from sinvig_jax import metrics  # noqa: E402
 from sinvig_jax.input_pipeline import TASKS  # noqa: E402
+from sinvig_jax.tokenizer import bins_to_box  # noqa: E402
 
 
 def region_scores(words: np.ndarray, targets: np.ndarray, cands: np.ndarray | None, batch: dict,
-                  relations: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+                  relations: tuple[np.ndarray, np.ndarray] | None = None, bins: np.ndarray | None = None) -> dict:
     """Per-example sums for one batch (numpy): {name: float [B]} of hits and counts. `relations`: the
-    relation head's (rank, near) logits over the grid, or None."""
+    relation head's (rank, near) logits over the grid, or None; `bins`: the box head's logits over the
+    grid [B, N, 4, NUM_BINS], or None."""
     wmask = batch["region_words"] > 0
     has = wmask.any(-1)
     top = words.argmax(-1)[..., None]
@@ -49,6 +54,12 @@ def region_scores(words: np.ndarray, targets: np.ndarray, cands: np.ndarray | No
     tc = batch["target_cell"]
     out["ptr_n"] = (tc >= 0).astype(float)
     out["ptr_hit"] = ((targets.argmax(-1) == tc) & (tc >= 0)).astype(float)
+    if bins is not None:
+        cell = targets.argmax(-1)
+        picked = bins[np.arange(len(cell)), cell].argmax(-1)  # [B, 4] location bins
+        iou = np.asarray([metrics.box_iou(bins_to_box(picked[i], *batch["image_size"][i])[None],
+                                          np.asarray(batch["target_box"][i])[None])[0] for i in range(len(cell))])
+        out["ptr_box_hit"] = ((iou > 0.5) & (tc >= 0)).astype(float)
     if cands is not None:
         lab = batch["region_cands"]
         m = lab >= 0
@@ -91,13 +102,13 @@ def main(argv=None) -> dict[str, dict[str, float]]:
     @jax.jit
     def heads(variables, image, enc_tokens, dec_inputs):
         out = model.apply(variables, image, enc_tokens, dec_inputs, method=model.forward_with_regions)
-        return out[1], out[3], (out[4] if with_cands else None), (out[-2:] if with_rels else None)
+        return out[1], out[2], out[3], (out[4] if with_cands else None), (out[-2:] if with_rels else None)
 
     sums: dict[str, dict[str, float]] = {}
     for batch in batches:
-        words, targets, cands, rels = jax.device_get(heads(variables, batch["image"], batch["enc_tokens"],
-                                                           batch["dec_inputs"]))
-        scores = region_scores(words, targets, cands, batch, rels)
+        words, bins, targets, cands, rels = jax.device_get(heads(variables, batch["image"], batch["enc_tokens"],
+                                                                 batch["dec_inputs"]))
+        scores = region_scores(words, targets, cands, batch, rels, bins)
         for t in np.unique(batch["task_id"][batch["valid"]]):
             rows = batch["valid"] & (batch["task_id"] == t)
             acc = sums.setdefault(TASKS[int(t)].value, {"examples": 0.0})
@@ -107,13 +118,14 @@ def main(argv=None) -> dict[str, dict[str, float]]:
 
     ratio = lambda s, num, den: round(s[num] / s[den], 3) if s.get(den) else None  # noqa: E731
     table = {task: {"examples": int(s["examples"]), "word_acc": ratio(s, "word_hit", "word_n"),
-                    "pointer_acc": ratio(s, "ptr_hit", "ptr_n"), "cand_acc": ratio(s, "cand_hit", "cand_n"),
+                    "pointer_acc": ratio(s, "ptr_hit", "ptr_n"), "pointer_box": ratio(s, "ptr_box_hit", "ptr_n"),
+                    "cand_acc": ratio(s, "cand_hit", "cand_n"),
                     "cand_exact": ratio(s, "exact", "rows"),
                     "one_left_pred_one": ratio(s, "one_true_pred_one", "one_true"),
                     "several_left_pred_one": ratio(s, "many_true_pred_one", "many_true"),
                     "rank_acc": ratio(s, "rank_hit", "rank_n"), "near_acc": ratio(s, "near_hit", "near_n")}
              for task, s in sorted(sums.items())}
-    cols = ["examples", "word_acc", "pointer_acc", "cand_acc", "cand_exact", "one_left_pred_one",
+    cols = ["examples", "word_acc", "pointer_acc", "pointer_box", "cand_acc", "cand_exact", "one_left_pred_one",
             "several_left_pred_one"] + (["rank_acc", "near_acc"] if with_rels else [])
     print(f"region heads of {a.checkpoint} (step {step}) on {a.split}:\n")
     print("| task | " + " | ".join(cols) + " |")

@@ -161,8 +161,7 @@ def relation_cell_targets(batch: dict[str, jax.Array], cells: jax.Array | None) 
     rank, near = batch["region_rank"], batch["region_near"]
     if cells is None:
         return rank, near
-    occupied = (batch["region_words"] > 0).any(-1) | (batch["region_bins"] >= 0).any(-1)
-    keep = jnp.take_along_axis(occupied, cells, axis=-1)[..., None]
+    keep = jnp.take_along_axis(occupied_cells(batch["region_words"], batch["region_bins"]), cells, axis=-1)[..., None]
     return (jnp.where(keep, jnp.take_along_axis(rank, cells[..., None], axis=1), -1),
             jnp.where(keep, jnp.take_along_axis(near, cells[..., None], axis=1), 0))
 
@@ -200,6 +199,11 @@ def region_losses(word_logits: jax.Array, bin_logits: jax.Array, target_logits: 
             "word_acc": word_acc, "bin_err": bin_err, "target_acc": tacc, "target_n": tmask.sum()}
 
 
+def occupied_cells(words: jax.Array, bins: jax.Array) -> jax.Array:
+    """bool [B,N]: the cells that hold an object (region words or bins)."""
+    return (words > 0).any(-1) | (bins >= 0).any(-1)
+
+
 def select_region_cells(words: jax.Array, bins: jax.Array, k: int
                         ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """The first `k` cells of each example that hold an object (region words or bins), for the
@@ -207,7 +211,7 @@ def select_region_cells(words: jax.Array, bins: jax.Array, k: int
     [B,k,P] and bins [B,k,4], padding cells masked as empty; the fraction of occupied cells left out,
     0 when no example has more than k). Equal losses to the full grid when k covers every example's
     objects (the tabletop world has at most 7); train.region_cells sets k."""
-    occupied = (words > 0).any(-1) | (bins >= 0).any(-1)  # [B,N]
+    occupied = occupied_cells(words, bins)  # [B,N]
     cells = jnp.argsort(~occupied, axis=-1, stable=True)[:, :k].astype(jnp.int32)  # occupied first, in order
     keep = jnp.take_along_axis(occupied, cells, axis=-1)
     words_k = jnp.where(keep[..., None], jnp.take_along_axis(words, cells[..., None], axis=1), 0)
