@@ -68,9 +68,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.model.zero_init_out = True
     # A relation head on the occupied cells (twenty-first session, BENCHMARKS.md): each object's rank
     # among its label's objects from the left / right and the labels it is the nearest of its label
-    # to, from the boxes and labels. Two seeds each, in the budget on a fast hour: test MT-VG 61.2 /
-    # 62.8% against 57.4 / 56.8%, val 62.3 / 62.0% against 60.3 / 61.3%, the held-out Guesser pointer
-    # 0.68 / 0.66 against 0.56 / 0.58; a step 3% dearer.
+    # to, from the boxes and labels. Three seeds each, in the budget on a fast hour: test MT-VG 61.2 /
+    # 62.8 / 62.0% against 57.4 / 56.8 / 57.2%, val 62.3 / 62.0 / 64.3% against 60.3 / 61.3 / 61.7%;
+    # a step 3% dearer.
     c.model.relation_head = True
 
     c.tokenizer.path = "data/tabletop/tokenizer.model"
