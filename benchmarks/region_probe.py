@@ -41,24 +41,27 @@ from sinvig_jax.input_pipeline import TASKS  # noqa: E402
 from sinvig_jax.tokenizer import bins_to_box  # noqa: E402
 
 
+def bag_hits(logits: np.ndarray, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per example: the cells with words whose argmax piece is one of them, and the cells with words."""
+    mask = words > 0
+    return (((logits.argmax(-1)[..., None] == words) & mask).any(-1).sum(-1).astype(float),
+            mask.any(-1).sum(-1).astype(float))
+
+
 def region_scores(words: np.ndarray, targets: np.ndarray, cands: np.ndarray | None, batch: dict,
                   relations: tuple[np.ndarray, np.ndarray] | None = None, bins: np.ndarray | None = None) -> dict:
     """Per-example sums for one batch (numpy): {name: float [B]} of hits and counts. `relations`: the
     relation head's (rank, near) logits over the grid, or None; `bins`: the box head's logits over the
     grid [B, N, 4, NUM_BINS], or None."""
-    wmask = batch["region_words"] > 0
-    has = wmask.any(-1)
-    top = words.argmax(-1)[..., None]
-    out = {"word_hit": ((top == batch["region_words"]) & wmask).any(-1).sum(-1).astype(float),
-           "word_n": has.sum(-1).astype(float)}
+    out = dict(zip(("word_hit", "word_n"), bag_hits(words, batch["region_words"]), strict=True))
     tc = batch["target_cell"]
     out["ptr_n"] = (tc >= 0).astype(float)
     out["ptr_hit"] = ((targets.argmax(-1) == tc) & (tc >= 0)).astype(float)
     if bins is not None:
         cell = targets.argmax(-1)
         picked = bins[np.arange(len(cell)), cell].argmax(-1)  # [B, 4] location bins
-        iou = np.asarray([metrics.box_iou(bins_to_box(picked[i], *batch["image_size"][i])[None],
-                                          np.asarray(batch["target_box"][i])[None])[0] for i in range(len(cell))])
+        boxes = np.stack([bins_to_box(picked[i], *batch["image_size"][i]) for i in range(len(cell))])
+        iou = metrics.box_iou(boxes, np.asarray(batch["target_box"]))
         out["ptr_box_hit"] = ((iou > 0.5) & (tc >= 0)).astype(float)
     if cands is not None:
         lab = batch["region_cands"]
@@ -79,10 +82,7 @@ def region_scores(words: np.ndarray, targets: np.ndarray, cands: np.ndarray | No
         lab = batch["region_rank"]
         m = lab >= 0
         out["rank_n"], out["rank_hit"] = m.sum((1, 2)).astype(float), ((rank.argmax(-1) == lab) & m).sum((1, 2))
-        nmask = batch["region_near"] > 0
-        top = near.argmax(-1)[..., None]
-        out["near_n"] = nmask.any(-1).sum(-1).astype(float)
-        out["near_hit"] = ((top == batch["region_near"]) & nmask).any(-1).sum(-1).astype(float)
+        out["near_hit"], out["near_n"] = bag_hits(near, batch["region_near"])
     return out
 
 

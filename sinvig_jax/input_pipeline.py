@@ -471,13 +471,12 @@ def relation_targets(record: rec_lib.Record, tok: tk.Tokenizer, owner: np.ndarra
             if pool:
                 d = np.hypot(*(centres[pool] - centres[j]).T)
                 nearest_to[pool[int(np.lexsort((pool, d))[0])]].append(j)
+    pieces = {x: tok.encode(x) if x else [] for x in set(labels)}
     held = np.flatnonzero(owner >= 0)
     rank[held] = obj_rank[owner[held]]
     for cell in held:
-        ids: list[int] = []
-        for j in nearest_to[owner[cell]]:
-            ids += [t for t in tok.encode(labels[j]) if t not in ids] if labels[j] else []
-        near[cell, : min(len(ids), max_words)] = ids[:max_words]
+        ids = list(dict.fromkeys(t for j in nearest_to[owner[cell]] for t in pieces[labels[j]]))[:max_words]
+        near[cell, : len(ids)] = ids
     return {"region_rank": rank, "region_near": near}
 
 
