@@ -70,8 +70,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # among its label's objects from the left / right and the labels it is the nearest of its label
     # to, from the boxes and labels. Three seeds each, in the budget on a fast hour: test MT-VG 61.2 /
     # 62.8 / 62.0% against 57.4 / 56.8 / 57.2%, val 62.3 / 62.0 / 64.3% against 60.3 / 61.3 / 61.7%;
-    # a step 3% dearer.
+    # a step 3% dearer. Its losses at weight 3 instead of 1 (twenty-second session): three seeds, test
+    # 65.8 / 61.4 / 64.8% (mean 64.0 against 62.0), val 68.3 / 61.3 / 63.0% (mean 64.2 against 62.9),
+    # the order clue 57.3 / 41.3 / 48.0% of its test dialogues against 36.0-41.3%, in 3528-3570 steps
+    # against weight 1's 3119-4241; weight 10 is worse (val 51.0%, test 53.4%).
     c.model.relation_head = True
+    c.train.relation_loss_weight = 3.0
 
     c.tokenizer.path = "data/tabletop/tokenizer.model"
     c.tokenizer.vocab_size = 1536
