@@ -82,6 +82,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
     c.data.dir = "data/tabletop"
     # R0 data: the dialogues plus the world's referring set (its RefCOCO), the latter for grounding only.
+    # Its 20% ordinal / relational requests (the world's default since the twenty-third session,
+    # WorldConfig.p_refer_selector) teach the relation head's clues in the request: three seeds, test
+    # MT-VG 68.6 / 68.4 / 68.2% against 65.8 / 61.4 / 64.8% with attribute requests only, the order
+    # clue 60-63% against 41-57%, val 65.7 / 64.7 / 63.3% against 68.3 / 61.3 / 63.0% (BENCHMARKS.md).
     c.data.mixture = {"train": 1.0, "refer": 1.0}
     c.data.source_tasks = {"refer": {"guesser": 1.0, "detection": 1.0}}
     c.data.val = "val"

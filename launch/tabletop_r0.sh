@@ -9,12 +9,9 @@ WORK=${2:-workdirs/tabletop_r0}
 shift $(( $# > 2 ? 2 : $# )) || true
 [ -d .venv ] && . .venv/bin/activate
 
-if [ ! -f "$DATA/stats.json" ]; then
-  python -m data_pipelines.tabletop --out "$DATA"
-elif [ ! -f "$DATA/refer.arrayrecord" ]; then  # a world written before the refer split existed
-  python -m data_pipelines.tabletop --out "$DATA" --splits refer
-fi
-if [ ! -f "$DATA/tokenizer.model" ]; then
+# Writes the splits that are missing or stale (a world from an older default: only those splits change).
+python -m data_pipelines.tabletop --out "$DATA" --update --workers 2
+if [ ! -f "$DATA/tokenizer.model" ] || [ "$DATA/corpus.txt" -nt "$DATA/tokenizer.model" ]; then
   python -m sinvig_jax.tokenizer --corpus "$DATA/corpus.txt" --out "$DATA/tokenizer.model" --vocab_size 1536
 fi
 python -m sinvig_jax.train --config configs/tabletop_tiny.py --workdir "$WORK" \

@@ -9,6 +9,7 @@ from data_pipelines.tabletop import (
     DONT_UNDERSTAND,
     HELDOUT_COMBOS,
     HELDOUT_STYLE,
+    SPLITS,
     TRAIN_STYLES,
     SimulatedUser,
     WorldConfig,
@@ -17,6 +18,7 @@ from data_pipelines.tabletop import (
     parse_question,
     scene_from_meta,
 )
+from data_pipelines.tabletop.generate import stale_splits
 from data_pipelines.tabletop.semantics import SIMPLE_ATTRS, Question, match, update
 
 CFG = WorldConfig.small(n_train=150)
@@ -63,7 +65,8 @@ def test_refer_split_with_relational_and_pointing_requests():
         assert (ex.scene.gesture is not None) == (ex.mode == "gesture")
     assert any(ex.request_desc.order or ex.request_desc.near is not None or ex.request_desc.side
                or ex.request_desc.between for ex in exs if ex.mode == "selector")
-    assert {ex.mode for ex in generate_split(CFG.replace(n_refer=20), "refer")} == {"attr"}  # without the knobs
+    assert {ex.mode for ex in generate_split(CFG.replace(n_refer=20, p_refer_selector=0), "refer")} == {"attr"}
+    assert "selector" in {ex.mode for ex in generate_split(CFG.replace(n_refer=20), "refer")}  # the default's 20%
     with pytest.raises(ValueError, match="p_refer_selector"):
         CFG.replace(p_refer_selector=0.7, p_refer_gesture=0.4)
 
@@ -244,6 +247,55 @@ def test_records_round_trip_and_cli(tmp_path):
     assert not any(w in " ".join(corpus).split() for w in ("kindly", "affirmative"))  # held-out style words
     img = grid_image(recs[:4], cols=2)
     assert img.size[0] > 2 * 96 * 3
+
+
+def test_cli_update_writes_only_stale_splits(tmp_path, capsys):
+    from data_pipelines.tabletop.__main__ import main
+
+    base = ["--out", str(tmp_path), "--small", "--train", "8", "--val", "2", "--test", "2", "--unlabeled", "2",
+            "--hri", "1", "--refer", "6", "--no-progress"]
+    main(base + ["--refer-selector", "0"])  # a world from before the refer knob's default
+
+    def snapshot():
+        return {p.name: p.read_bytes() for p in tmp_path.glob("*.arrayrecord")} | {
+            "corpus.txt": (tmp_path / "corpus.txt").read_bytes()}
+
+    def stats():
+        return json.loads((tmp_path / "stats.json").read_text())
+
+    before = snapshot()
+    assert main(base + ["--refer-selector", "0", "--update"]) == {} and "up to date" in capsys.readouterr().out
+    main(base + ["--update"])  # the default knob now: refer alone is stale
+    assert "writing refer (" in capsys.readouterr().out
+    after = snapshot()
+    assert after["refer.arrayrecord"] != before["refer.arrayrecord"]
+    assert {k: v for k, v in after.items() if k != "refer.arrayrecord"} == {
+        k: v for k, v in before.items() if k != "refer.arrayrecord"}
+    st = stats()
+    assert st["config"]["p_refer_selector"] == 0.2 and st["splits"]["refer"]["count"] == 6
+    assert set(st["split_words"]) == set(SPLITS) and st["vocabulary_size_all"] >= st["vocabulary_size_train"] > 0
+    # byte for byte what a fresh world under the same config writes
+    fresh = tmp_path / "fresh"
+    main(["--out", str(fresh)] + base[2:] + ["--splits", "refer"])
+    assert (fresh / "refer.arrayrecord").read_bytes() == after["refer.arrayrecord"]
+    assert main(base + ["--update"]) == {}
+    # another size: only that split (and, for train, the corpus) is rewritten
+    main(base[:4] + ["12"] + base[5:] + ["--update"])
+    assert "writing train (" in capsys.readouterr().out
+    st = stats()
+    assert st["config"]["n_train"] == 12 and st["splits"]["train"]["count"] == 12 and st["corpus_lines"] > 0
+    assert snapshot()["val.arrayrecord"] == before["val.arrayrecord"]
+    # writing one split without --update keeps the other splits' sizes in the stats
+    main(["--out", str(tmp_path), "--small", "--splits", "val", "--val", "3", "--no-progress"])
+    st = stats()
+    assert st["config"]["n_val"] == 3 and st["config"]["n_train"] == 12 and st["splits"]["refer"]["count"] == 6
+    # a knob that shapes a split not being written: a clear error, nothing written
+    kept = snapshot()
+    with pytest.raises(SystemExit):
+        main(base + ["--splits", "hri", "--refer-selector", "0.5"])
+    assert "p_refer_selector 0.2 -> 0.5" in capsys.readouterr().err and snapshot() == kept
+    # a shared field: every split is stale
+    assert set(stale_splits(tmp_path, WorldConfig.small(image_size=64))) == set(SPLITS)
 
 
 def test_user_survives_random_questions():

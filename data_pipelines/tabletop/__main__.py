@@ -1,6 +1,7 @@
 """Writes the tabletop world: every split as `DIR/<split>.arrayrecord`, plus `corpus.txt` and `stats.json`.
 
   python -m data_pipelines.tabletop --out data/tabletop [--seed 0] [--train 4000 --val 300 --refer 8000 ...] [--small]
+  python -m data_pipelines.tabletop --out data/tabletop --update   # only what is missing or stale
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ import argparse
 import json
 
 from data_pipelines.tabletop.config import SPLITS, WorldConfig
-from data_pipelines.tabletop.generate import write_dataset
+from data_pipelines.tabletop.generate import WorldMismatchError, stale_splits, write_dataset
 
 
 def main(argv=None) -> dict:
@@ -27,6 +28,9 @@ def main(argv=None) -> dict:
     p.add_argument("--refer-selector", type=float, help="share of refer requests that are ordinal / relational")
     p.add_argument("--refer-gesture", type=float, help="share of refer requests that point (a gesture)")
     p.add_argument("--splits", default=",".join(SPLITS), help="comma-separated subset of " + ",".join(SPLITS))
+    p.add_argument("--update", action="store_true",
+                   help="write only those of --splits that are missing from --out or were generated under other "
+                        "knobs or sizes (per its stats.json); nothing when it is up to date")
     p.add_argument("--workers", type=int, default=1, help="processes (output is identical for any value)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
@@ -43,8 +47,18 @@ def main(argv=None) -> dict:
     bad = [s for s in splits if s not in SPLITS]
     if bad:
         p.error(f"unknown split(s) {bad}; expected a subset of {list(SPLITS)}")
-    stats = write_dataset(a.out, cfg, splits, workers=a.workers, progress=not a.no_progress)
-    summary = {k: v for k, v in stats.items() if k not in ("config", "words_not_in_train")}
+    if a.update:
+        stale = stale_splits(a.out, cfg)
+        splits = [s for s in splits if s in stale]
+        if not splits:
+            print(f"{a.out} is up to date")
+            return {}
+        print(f"{a.out}: writing {', '.join(splits)} (missing or generated under other knobs or sizes)")
+    try:
+        stats = write_dataset(a.out, cfg, splits, workers=a.workers, progress=not a.no_progress)
+    except WorldMismatchError as e:
+        p.error(str(e))
+    summary = {k: v for k, v in stats.items() if k not in ("config", "words_not_in_train", "split_words")}
     summary["splits"] = {s: {k: v for k, v in d.items() if k in ("count", "ambiguity_rate", "mean_turns", "seconds")}
                          for s, d in stats["splits"].items()}
     print(json.dumps(summary, indent=1))

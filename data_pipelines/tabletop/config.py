@@ -12,6 +12,9 @@ TRAINING_SPLITS: tuple[str, ...] = ("train", "refer")  # training styles only, n
 HRI_SUBSETS: tuple[str, ...] = ("scene", "human", "language")
 # Fixed ids mixed into every example's seed: (seed, split id, index) -> independent streams.
 SPLIT_IDS: dict[str, int] = {name: i for i, name in enumerate(SPLITS)}
+# WorldConfig fields that shape one split only (besides the sizes, n_<split>): rewriting that split alone
+# under new values keeps the world consistent.
+SPLIT_ONLY_KNOBS: dict[str, tuple[str, ...]] = {"refer": ("p_refer_selector", "p_refer_gesture")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,9 +44,10 @@ class WorldConfig:
     p_selector_request: float = 0.08  # ordinal / relational requests in the common splits
     p_affordance_request: float = 0.06
     # the refer split's requests (all unambiguous): ordinal / relational selectors ('the second cup from
-    # the left', 'the cup near the bowl') and pointing gestures, the rest attributes. 0 and 0: attributes
-    # only, as RefCOCO without its relational expressions (the world before this knob)
-    p_refer_selector: float = 0.0
+    # the left', 'the cup near the bowl') and pointing gestures, the rest attributes; RefCOCO's share of
+    # relational expressions. 0 and 0: attributes only (the world before the twenty-third session, whose
+    # R0 reached 61-66% test against 68% with 0.2 selectors: BENCHMARKS.md)
+    p_refer_selector: float = 0.2
     p_refer_gesture: float = 0.0
     p_heldout_target: float = 0.2  # val/test: fraction of targets drawn from the held-out combos
     heldout_in_unlabeled: bool = True  # the self-evolution pool may show held-out combos
@@ -60,6 +64,12 @@ class WorldConfig:
             return 3 * self.n_hri_per_subset
         return {"train": self.n_train, "val": self.n_val, "test": self.n_test,
                 "unlabeled": self.n_unlabeled, "refer": self.n_refer}[split]
+
+    @staticmethod
+    def split_fields(split: str) -> tuple[str, ...]:
+        """The fields that shape `split` alone: its size and its own knobs (SPLIT_ONLY_KNOBS)."""
+        size = "n_hri_per_subset" if split == "hri" else f"n_{split}"
+        return (size, *SPLIT_ONLY_KNOBS.get(split, ()))
 
     @classmethod
     def small(cls, **overrides) -> WorldConfig:

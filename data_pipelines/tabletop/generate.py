@@ -297,19 +297,69 @@ def _hist(c: collections.Counter) -> dict:
     return {str(k): c[k] for k in sorted(c)}
 
 
+class WorldMismatchError(ValueError):
+    """Writing some splits of a world generated under other values of the fields the rest depend on."""
+
+
+def _config_json(cfg) -> dict:
+    """A WorldConfig (or its stats.json form) as JSON values, so tuples and lists compare equal."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else cfg))
+
+
+def _read_stats(out_dir: str) -> dict | None:
+    path = os.path.join(out_dir, "stats.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def stale_splits(out_dir: str | os.PathLike, cfg: WorldConfig) -> list[str]:
+    """The splits that `write_dataset(out_dir, cfg)` would write differently from what `out_dir` holds:
+    missing, of another size, or generated under other values of their own knobs; every split when a
+    field they share differs or there is no stats.json."""
+    out_dir = os.fspath(out_dir)
+    old = _read_stats(out_dir)
+    if old is None:
+        return list(SPLITS)
+    old_cfg, new_cfg = _config_json(old.get("config", {})), _config_json(cfg)
+    own = {k for split in SPLITS for k in WorldConfig.split_fields(split)}
+    if any(old_cfg.get(k) != v for k, v in new_cfg.items() if k not in own):
+        return list(SPLITS)
+    return [split for split in SPLITS
+            if not os.path.exists(os.path.join(out_dir, f"{split}.arrayrecord"))
+            or old.get("splits", {}).get(split, {}).get("count") != cfg.n(split)
+            or any(old_cfg.get(k) != new_cfg[k] for k in WorldConfig.split_fields(split))]
+
+
 def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *, workers: int = 1,
                   progress: bool = True) -> dict:
     """Writes `<split>.arrayrecord` for each split, `corpus.txt` (train text) and `stats.json`.
 
-    Without 'train' in `splits` the existing corpus is kept and the new splits' stats are merged
-    into an existing stats.json (which must come from the same WorldConfig)."""
+    Writing some splits only keeps the others and their stats: `cfg` must then agree with the existing
+    stats.json on every field that shapes a split not written (WorldConfig.split_fields), except the
+    sizes of those splits, which stay as they were. The corpus is rewritten with 'train' only."""
     from data_pipelines.records import write_records
 
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
-    stats = {"config": dataclasses.asdict(cfg), "splits": {}}
+    stats = {"config": _config_json(cfg), "splits": {}}
+    old = _read_stats(out_dir) if set(splits) != set(SPLITS) else None
+    if old is not None:  # check before writing anything
+        old_cfg = _config_json(old.get("config", {}))
+        kept_sizes = {WorldConfig.split_fields(split)[0] for split in SPLITS if split not in splits}
+        written = {k for split in splits for k in WorldConfig.split_fields(split)}
+        diff = sorted(k for k in set(old_cfg) | set(stats["config"])
+                      if k not in kept_sizes | written and old_cfg.get(k) != stats["config"].get(k))
+        if diff:
+            changes = ", ".join(f"{k} {old_cfg.get(k)} -> {stats['config'].get(k)}" for k in diff)
+            others = ", ".join(s for s in SPLITS if s not in splits)
+            raise WorldMismatchError(f"{out_dir} was generated with another WorldConfig ({changes}), which shapes "
+                                     f"splits not being written ({others}); regenerate all splits, keep those "
+                                     "values, or use another --out")
+        stats["config"].update({k: old_cfg[k] for k in kept_sizes if k in old_cfg})
     corpus: list[str] = []
-    all_words: set[str] = set()
+    split_words: dict[str, list[str]] = {}
     t_start = time.time()
     pool = None
     if workers > 1:
@@ -326,19 +376,20 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
                 from tqdm import tqdm
 
                 it = tqdm(it, total=len(jobs), desc=split, unit="ex")
+            seen: set[str] = set()
 
-            def records(it=it, st=st, split=split):
+            def records(it=it, st=st, split=split, seen=seen):
                 for raw, s in it:
                     st.add(s)
                     if "text" in s:
-                        ws = {w for line in s["text"] for w in words(line)}
-                        all_words.update(ws)
+                        seen.update(w for line in s["text"] for w in words(line))
                         if split == "train":
                             corpus.extend(s["text"])
                     yield _Raw(raw)
 
             n = write_records(os.path.join(out_dir, f"{split}.arrayrecord"), records())
             assert n == len(jobs)
+            split_words[split] = sorted(seen)
             stats["splits"][split] = {**st.to_json(), "seconds": round(time.time() - t0, 2)}
     finally:
         if pool:
@@ -349,22 +400,21 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
         with open(os.path.join(out_dir, "corpus.txt.tmp"), "w") as f:
             f.writelines(line.lower() + "\n" for line in corpus)
         os.replace(os.path.join(out_dir, "corpus.txt.tmp"), os.path.join(out_dir, "corpus.txt"))
-        train_words = {w for line in corpus for w in words(line)}
-        stats.update({"vocabulary_size_train": len(train_words),
-                      "words_not_in_train": sorted(all_words - train_words), "corpus_lines": len(corpus)})
-    elif os.path.exists(stats_path):
-        # Adding splits to an existing dataset: keep its corpus and the other splits' stats.
-        with open(stats_path) as f:
-            old = json.load(f)
-        # Split sizes do not change other splits' examples (each is seeded by seed, split, index).
-        same = lambda c: {k: v for k, v in json.loads(json.dumps(c)).items() if not k.startswith("n_")}  # noqa: E731
-        if same(old.get("config", {})) != same(stats["config"]):
-            raise ValueError(f"{out_dir} was generated with a different WorldConfig; regenerate all splits "
-                             f"or use another --out (old {old.get('config')}, new {stats['config']})")
-        stats = {**old, "splits": {**old.get("splits", {}), **stats["splits"]}}
+        stats["corpus_lines"] = len(corpus)
+    if old is not None:  # some splits written: merge with the others
+        stats = {**old, "config": stats["config"], "splits": {**old.get("splits", {}), **stats["splits"]},
+                 **({"corpus_lines": stats["corpus_lines"]} if "corpus_lines" in stats else {})}
+        split_words = {**old.get("split_words", {}), **split_words}
+    stats["split_words"] = split_words
+    for k in ("vocabulary_size_train", "vocabulary_size_all", "words_not_in_train"):
+        stats.pop(k, None)
+    if set(split_words) >= set(stats["splits"]):  # else a world written before split_words: unknown
+        all_words = set().union(*split_words.values())
+        train_words = set(split_words.get("train", ()))
+        stats.update({"vocabulary_size_train": len(train_words), "vocabulary_size_all": len(all_words),
+                      "words_not_in_train": sorted(all_words - train_words)})
     stats.update({
         "seconds": round(time.time() - t_start, 2),
-        "vocabulary_size_all": len(all_words),
         "heldout_style": vocab.HELDOUT_STYLE,
         "train_styles": list(vocab.TRAIN_STYLES),
         "heldout_combos": [list(p) for p in vocab.HELDOUT_COMBOS],
