@@ -353,9 +353,11 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
                       if k not in kept_sizes | written and old_cfg.get(k) != stats["config"].get(k))
         if diff:
             changes = ", ".join(f"{k} {old_cfg.get(k)} -> {stats['config'].get(k)}" for k in diff)
-            others = ", ".join(s for s in SPLITS if s not in splits)
+            owner = {k: split for split in SPLITS for k in WorldConfig.split_fields(split)}
+            shaped = (", ".join(sorted({owner[k] for k in diff}, key=SPLITS.index)) if all(k in owner for k in diff)
+                      else "every split")
             raise WorldMismatchError(f"{out_dir} was generated with another WorldConfig ({changes}), which shapes "
-                                     f"splits not being written ({others}); regenerate all splits, keep those "
+                                     f"{shaped}, not all being written; regenerate those splits too, keep those "
                                      "values, or use another --out")
         stats["config"].update({k: old_cfg[k] for k in kept_sizes if k in old_cfg})
     corpus: list[str] = []
