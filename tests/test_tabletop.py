@@ -294,10 +294,10 @@ def test_cli_update_writes_only_stale_splits(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(base + ["--splits", "hri", "--refer-selector", "0.5"])
     err = capsys.readouterr().err
-    assert "p_refer_selector 0.2 -> 0.5" in err and "shapes refer," in err and snapshot() == kept
+    assert "p_refer_selector 0.2 -> 0.5" in err and "shapes refer (not being written)" in err and snapshot() == kept
     with pytest.raises(SystemExit):  # a field every split depends on
         main(base + ["--splits", "hri", "--image-size", "64"])
-    assert "image_size 96 -> 64), which shapes every split" in capsys.readouterr().err and snapshot() == kept
+    assert "image_size 96 -> 64), which every split depends on" in capsys.readouterr().err and snapshot() == kept
     # a shared field: every split is stale
     assert set(stale_splits(tmp_path, WorldConfig.small(image_size=64))) == set(SPLITS)
 

@@ -354,11 +354,13 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
         if diff:
             changes = ", ".join(f"{k} {old_cfg.get(k)} -> {stats['config'].get(k)}" for k in diff)
             owner = {k: split for split in SPLITS for k in WorldConfig.split_fields(split)}
-            shaped = (", ".join(sorted({owner[k] for k in diff}, key=SPLITS.index)) if all(k in owner for k in diff)
-                      else "every split")
-            raise WorldMismatchError(f"{out_dir} was generated with another WorldConfig ({changes}), which shapes "
-                                     f"{shaped}, not all being written; regenerate those splits too, keep those "
-                                     "values, or use another --out")
+            if all(k in owner for k in diff):
+                shaped = ", ".join(sorted({owner[k] for k in diff}, key=SPLITS.index))
+                fix = f"which shapes {shaped} (not being written): write {shaped} too"
+            else:
+                fix = "which every split depends on: regenerate all splits"
+            raise WorldMismatchError(f"{out_dir} was generated with another WorldConfig ({changes}), {fix}, keep "
+                                     "the old values, or use another --out")
         stats["config"].update({k: old_cfg[k] for k in kept_sizes if k in old_cfg})
     corpus: list[str] = []
     split_words: dict[str, list[str]] = {}
