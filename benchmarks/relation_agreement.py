@@ -1,6 +1,6 @@
 """How often the relation head's targets answer the tabletop dialogues' relational questions.
 
-  python benchmarks/relation_agreement.py --data data/tabletop --split train [--tokenizer PATH]
+  python benchmarks/relation_agreement.py --data data/tabletop --split train [--config configs/X.py] [--tokenizer PATH]
 
 The head's targets (`input_pipeline.relation_targets`) come from boxes and labels alone: a cell's rank
 among its label's objects from the left / right, and the labels it is the nearest object of its label
@@ -25,6 +25,7 @@ import os
 from data_pipelines.records import read_records
 from data_pipelines.tabletop import scene_from_meta
 from data_pipelines.tabletop.semantics import Description, match
+from sinvig_jax import config_lib
 from sinvig_jax import input_pipeline as ip
 from sinvig_jax import tokenizer as tk
 
@@ -77,10 +78,11 @@ def main(argv=None) -> dict:
     p.add_argument("--data", required=True)
     p.add_argument("--split", default="train")
     p.add_argument("--tokenizer", default=None, help="default: DATA/tokenizer.model")
-    p.add_argument("--grid", type=int, default=6, help="image grid (tabletop_tiny: 96 px / 16 = 6)")
+    p.add_argument("--config", default="configs/tabletop_tiny.py", help="the model whose image grid the targets use")
     a = p.parse_args(argv)
     tok = tk.Tokenizer.load(a.tokenizer or os.path.join(a.data, "tokenizer.model"))
-    out = agreement(read_records(os.path.join(a.data, f"{a.split}.arrayrecord")), tok, a.grid)
+    grid = ip.image_grid(config_lib.load_config(a.config).model)
+    out = agreement(read_records(os.path.join(a.data, f"{a.split}.arrayrecord")), tok, grid)
     print(json.dumps({"data": a.data, "split": a.split, **out}, indent=1))
     return out
 

@@ -66,10 +66,13 @@ class WorldConfig:
                 "unlabeled": self.n_unlabeled, "refer": self.n_refer}[split]
 
     @staticmethod
-    def split_fields(split: str) -> tuple[str, ...]:
-        """The fields that shape `split` alone: its size and its own knobs (SPLIT_ONLY_KNOBS)."""
-        size = "n_hri_per_subset" if split == "hri" else f"n_{split}"
-        return (size, *SPLIT_ONLY_KNOBS.get(split, ()))
+    def size_field(split: str) -> str:
+        return "n_hri_per_subset" if split == "hri" else f"n_{split}"
+
+    @classmethod
+    def field_splits(cls) -> dict[str, str]:
+        """field -> the one split it shapes (its size and SPLIT_ONLY_KNOBS); the other fields shape all."""
+        return {k: split for split in SPLITS for k in (cls.size_field(split), *SPLIT_ONLY_KNOBS.get(split, ()))}
 
     @classmethod
     def small(cls, **overrides) -> WorldConfig:

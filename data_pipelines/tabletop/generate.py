@@ -314,6 +314,11 @@ def _read_stats(out_dir: str) -> dict | None:
         return json.load(f)
 
 
+def _changed_fields(old: dict, new: dict) -> list[str]:
+    """The config fields (JSON form) whose values differ, absent ones included."""
+    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+
+
 def stale_splits(out_dir: str | os.PathLike, cfg: WorldConfig) -> list[str]:
     """The splits that `write_dataset(out_dir, cfg)` would write differently from what `out_dir` holds:
     missing, of another size, or generated under other values of their own knobs; every split when a
@@ -322,14 +327,14 @@ def stale_splits(out_dir: str | os.PathLike, cfg: WorldConfig) -> list[str]:
     old = _read_stats(out_dir)
     if old is None:
         return list(SPLITS)
-    old_cfg, new_cfg = _config_json(old.get("config", {})), _config_json(cfg)
-    own = {k for split in SPLITS for k in WorldConfig.split_fields(split)}
-    if any(old_cfg.get(k) != v for k, v in new_cfg.items() if k not in own):
+    changed = _changed_fields(_config_json(old.get("config", {})), _config_json(cfg))
+    owner = WorldConfig.field_splits()
+    if any(k not in owner for k in changed):
         return list(SPLITS)
     return [split for split in SPLITS
             if not os.path.exists(os.path.join(out_dir, f"{split}.arrayrecord"))
             or old.get("splits", {}).get(split, {}).get("count") != cfg.n(split)
-            or any(old_cfg.get(k) != new_cfg[k] for k in WorldConfig.split_fields(split))]
+            or any(owner[k] == split for k in changed)]
 
 
 def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *, workers: int = 1,
@@ -337,7 +342,7 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
     """Writes `<split>.arrayrecord` for each split, `corpus.txt` (train text) and `stats.json`.
 
     Writing some splits only keeps the others and their stats: `cfg` must then agree with the existing
-    stats.json on every field that shapes a split not written (WorldConfig.split_fields), except the
+    stats.json on every field that shapes a split not written (WorldConfig.field_splits), except the
     sizes of those splits, which stay as they were. The corpus is rewritten with 'train' only."""
     from data_pipelines.records import write_records
 
@@ -347,13 +352,12 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
     old = _read_stats(out_dir) if set(splits) != set(SPLITS) else None
     if old is not None:  # check before writing anything
         old_cfg = _config_json(old.get("config", {}))
-        kept_sizes = {WorldConfig.split_fields(split)[0] for split in SPLITS if split not in splits}
-        written = {k for split in splits for k in WorldConfig.split_fields(split)}
-        diff = sorted(k for k in set(old_cfg) | set(stats["config"])
-                      if k not in kept_sizes | written and old_cfg.get(k) != stats["config"].get(k))
+        owner = WorldConfig.field_splits()
+        kept_sizes = {WorldConfig.size_field(split) for split in SPLITS if split not in splits}
+        diff = [k for k in _changed_fields(old_cfg, stats["config"])
+                if owner.get(k) not in splits and k not in kept_sizes]
         if diff:
             changes = ", ".join(f"{k} {old_cfg.get(k)} -> {stats['config'].get(k)}" for k in diff)
-            owner = {k: split for split in SPLITS for k in WorldConfig.split_fields(split)}
             if all(k in owner for k in diff):
                 shaped = ", ".join(sorted({owner[k] for k in diff}, key=SPLITS.index))
                 fix = f"which shapes {shaped} (not being written): write {shaped} too"
@@ -406,8 +410,7 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
         os.replace(os.path.join(out_dir, "corpus.txt.tmp"), os.path.join(out_dir, "corpus.txt"))
         stats["corpus_lines"] = len(corpus)
     if old is not None:  # some splits written: merge with the others
-        stats = {**old, "config": stats["config"], "splits": {**old.get("splits", {}), **stats["splits"]},
-                 **({"corpus_lines": stats["corpus_lines"]} if "corpus_lines" in stats else {})}
+        stats = {**old, **stats, "splits": {**old.get("splits", {}), **stats["splits"]}}
         split_words = {**old.get("split_words", {}), **split_words}
     stats["split_words"] = split_words
     for k in ("vocabulary_size_train", "vocabulary_size_all", "words_not_in_train"):
