@@ -312,31 +312,54 @@ def task_loss_scale(config: ml_collections.ConfigDict) -> np.ndarray | None:
     return np.asarray([float(given.get(n, 1.0)) for n in names], np.float32)
 
 
+# The region heads' terms and the train.* weight each one takes.
+LOSS_TERM_WEIGHTS = {"word": "region_loss_weight", "box": "region_loss_weight", "target": "region_loss_weight",
+                     "cand": "candidate_loss_weight", "rank": "relation_loss_weight", "near": "relation_loss_weight"}
+
+
+def loss_hparams(config: ml_collections.ConfigDict) -> dict[str, np.ndarray]:
+    """The loss's weights as float32 arrays, for the jitted step's `hp` beside `optim.hparams`:
+    `loss_<term>` per region-head term of `LOSS_TERM_WEIGHTS` (scalars) and `task_scale` (`task_loss_scale`,
+    ones where none is given). As step inputs rather than constants, a sweep over them shares compiled
+    programs (the persistent cache) as a sweep over the rates does. Raises ValueError for a weight that
+    is negative or not finite."""
+    out: dict[str, np.ndarray] = {}
+    for term, key in LOSS_TERM_WEIGHTS.items():
+        w = float(config.train.get(key, 1.0))
+        if not (np.isfinite(w) and w >= 0):
+            raise ValueError(f"train.{key} must be finite and >= 0, got {w}")
+        out[f"loss_{term}"] = np.float32(w)
+    scale = task_loss_scale(config)
+    out["task_scale"] = np.ones(len(TASKS), np.float32) if scale is None else scale
+    return out
+
+
 def make_train_step(model, tx: optax.GradientTransformation, schedule, config: ml_collections.ConfigDict):
     label_smoothing = float(config.train.label_smoothing)
     bin_sigma = float(config.train.get("bin_label_sigma", 0.0))
     seed = int(config.seed)
     regions = bool(config.model.get("region_heads", False))
-    region_weight = float(config.train.get("region_loss_weight", 1.0))
     cand_head = regions and bool(config.model.get("candidate_head", False))
-    cand_weight = float(config.train.get("candidate_loss_weight", 1.0))
     rel_head = regions and bool(config.model.get("relation_head", False))
-    rel_weight = float(config.train.get("relation_loss_weight", 1.0))
     region_cells = int(config.train.get("region_cells", 0))
-    task_scale = task_loss_scale(config)  # a constant of the step: another weight compiles anew
-    task_scale = None if task_scale is None else jnp.asarray(task_scale)
     if region_cells < 0:
         raise ValueError(f"train.region_cells must be >= 0 (0 = every grid cell), got {region_cells}")
-
-    # the loss: the token loss plus the weighted region heads' terms (`loss_terms`)
-    term_weights = {"token": 1.0, "word": region_weight, "box": region_weight, "target": region_weight,
-                    "cand": cand_weight, "rank": rel_weight, "near": rel_weight}
+    # the loss: the token loss (each task's tokens scaled by task_scale) plus the weighted region heads'
+    # terms (`loss_terms`); the weights are constants of the step unless `hp` brings them (loss_hparams)
+    const_weights = loss_hparams(config)
+    const_scale = task_loss_scale(config)  # None (all 1): no scaling in the constants' program
 
     def train_step(state: TrainState, batch: dict[str, jax.Array], hp: dict[str, jax.Array] | None = None
                    ) -> tuple[TrainState, dict[str, jax.Array]]:
-        # hp (optim.hparams as arrays): the rates and the schedule's numbers as inputs of the compiled
-        # step, not constants in it (one program for a sweep's arms); None: those of `tx` / `schedule`
+        # hp (optim.hparams as arrays, and loss_hparams if the caller adds them): the rates, the schedule's
+        # numbers and the loss weights as inputs of the compiled step, not constants in it (one program
+        # for a sweep's arms); None: those of `tx` / `schedule` / the config
         tx_, schedule_ = (tx, schedule) if hp is None else optim.make_optimizer(config.optim, 0, hp)
+        lw = hp if hp is not None and "task_scale" in hp else const_weights
+        term_weights = {"token": 1.0, **{t: lw[f"loss_{t}"] for t in LOSS_TERM_WEIGHTS}}
+        task_scale = (hp["task_scale"] if hp is not None and "task_scale" in hp
+                      else None if const_scale is None else jnp.asarray(const_scale))
+
         rng = jax.random.fold_in(jax.random.key(seed + 1), state.step)
         weights = (batch["dec_targets"] > 0).astype(jnp.float32)
         cells, region_words, region_bins, dropped = (region_cell_targets(batch, region_cells) if regions
@@ -622,11 +645,15 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     log.info("model %s: %.2fM parameters", config.model.get("variant", ""), n_params / 1e6)
 
     replicated = NamedSharding(mesh, P())
+    loss_weights = loss_hparams(config)
+
     def run_hparams(total: int) -> dict[str, jax.Array]:
-        """optim.hparams for a run of `total` steps (the warmup of train.total_steps), as replicated
-        arrays: the compiled step takes them as inputs, so a length a time budget sets compiles nothing."""
-        h = optim.hparams(config.optim, total, warmup_of=max_steps)
-        return {k: jax.make_array_from_callback((), replicated, lambda _, v=v: v) for k, v in h.items()}
+        """optim.hparams for a run of `total` steps (the warmup of train.total_steps) and the loss weights
+        (loss_hparams), as replicated arrays: the compiled step takes them as inputs, so a length a time
+        budget sets, or another rate or loss weight, compiles nothing."""
+        h = optim.hparams(config.optim, total, warmup_of=max_steps) | loss_weights
+        return {k: jax.make_array_from_callback(np.shape(v), replicated, lambda i, v=v: np.asarray(v)[i])
+                for k, v in h.items()}
 
     hp = run_hparams(total_steps)
     train_step = jax.jit(make_train_step(model, tx, schedule, config),

@@ -439,6 +439,47 @@ def test_region_log_row_leaves_out_metrics_a_batch_did_not_measure():
                          "train/region_target_loss"}
 
 
+def region_batch(seed: int = 0, grid: int = 2) -> dict[str, np.ndarray]:
+    """A synthetic batch with the region, candidate and relation heads' targets (tiny_config's 2x2 grid)."""
+    batch = next(synthetic_batches(1, seed=seed))
+    rng = np.random.default_rng(seed)
+    batch["region_words"] = rng.integers(0, 1104, (8, grid * grid, 4)).astype(np.int32)
+    batch["region_bins"] = rng.integers(-1, 1000, (8, grid * grid, 4)).astype(np.int32)
+    batch["target_cell"] = rng.integers(-1, grid * grid, 8).astype(np.int32)
+    batch["region_cands"] = rng.integers(-1, 2, (8, grid * grid)).astype(np.int32)
+    batch["region_rank"] = rng.integers(-1, ip.RELATION_RANKS, (8, grid * grid, 2)).astype(np.int32)
+    batch["region_near"] = rng.integers(0, 1104, (8, grid * grid, 4)).astype(np.int32)
+    return batch
+
+
+def test_one_compiled_step_for_every_loss_weight():
+    """With train.loss_hparams in the step's hp the region, candidate, relation and per-task weights are
+    inputs: two arms of a weight sweep lower to the same program, and each gives the loss of the step
+    with its weights as constants. A negative or non-finite weight is refused by name."""
+    texts, losses = [], []
+    for cand, rel, tasks in ((1.0, 1.0, {}), (3.0, 0.5, {"guesser": 2.0})):
+        config = tiny_config(data=1, fsdp=1)
+        config.model.update(region_heads=True, candidate_head=True, relation_head=True)
+        config.train.update(candidate_loss_weight=cand, relation_loss_weight=rel, task_loss_weights=tasks)
+        model = build_model(config.model)
+        tx, schedule = optim.make_optimizer(config.optim, 10)
+        state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))  # noqa: B023
+        step = jax.jit(train.make_train_step(model, tx, schedule, config))
+        hp = optim.hparams(config.optim, 10) | train.loss_hparams(config)
+        batch = region_batch()
+        texts.append(step.lower(state, batch, hp).as_text())
+        traced, const = step(state, batch, hp)[1]["loss"], step(state, batch)[1]["loss"]
+        np.testing.assert_allclose(float(traced), float(const), rtol=1e-6)
+        losses.append(float(traced))
+    assert texts[0] == texts[1]
+    assert losses[0] != losses[1]
+    for key, bad in (("candidate_loss_weight", -1.0), ("region_loss_weight", float("nan"))):
+        config = tiny_config(data=1, fsdp=1)
+        config.train[key] = bad
+        with pytest.raises(ValueError, match=f"train.{key} must be finite and >= 0"):
+            train.loss_hparams(config)
+
+
 def test_region_heads_train_and_leave_inference_unchanged():
     config = tiny_config(data=1, fsdp=1)
     config.model.region_heads = True
@@ -448,15 +489,8 @@ def test_region_heads_train_and_leave_inference_unchanged():
     tx, schedule = optim.make_optimizer(config.optim, 10)
     state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))
     assert {"region_box_proj", "region_cand_proj", "region_rank_proj", "region_near_proj"} <= set(state.params)
-    batch = next(synthetic_batches(1))
+    batch = region_batch()
     grid = 16 // 8
-    rng = np.random.default_rng(0)
-    batch["region_words"] = rng.integers(0, 1104, (8, grid * grid, 4)).astype(np.int32)
-    batch["region_bins"] = rng.integers(-1, 1000, (8, grid * grid, 4)).astype(np.int32)
-    batch["target_cell"] = rng.integers(-1, grid * grid, 8).astype(np.int32)
-    batch["region_cands"] = rng.integers(-1, 2, (8, grid * grid)).astype(np.int32)
-    batch["region_rank"] = rng.integers(-1, ip.RELATION_RANKS, (8, grid * grid, 2)).astype(np.int32)
-    batch["region_near"] = rng.integers(0, 1104, (8, grid * grid, 4)).astype(np.int32)
     step = jax.jit(train.make_train_step(model, tx, schedule, config))
     new, m = step(*step(state, batch)[:1], batch)  # two steps: the schedule's lr is 0 at step 0
     assert np.isfinite(float(m["loss"]))
