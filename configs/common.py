@@ -61,7 +61,9 @@ def base_config() -> ml_collections.ConfigDict:
     # to its end there; train.budget_total_steps); a resumed run keeps its checkpoint's length.
     c.train.time_budget_s = 0.0
     c.train.label_smoothing = 0.1
-    c.train.region_loss_weight = 1.0  # with model.region_heads: weight of the region word + box losses
+    # The loss weights below (region, candidate, relation, per task) are inputs of the compiled step
+    # (train.loss_hparams), so a sweep over them reuses the persistent cache's programs.
+    c.train.region_loss_weight = 1.0  # with model.region_heads: weight of the region word, box and pointer losses
     # with model.region_heads: word and box logits on the first K object-holding cells only (0 = all cells;
     # exact when K covers every image's objects, else train/region_cells_dropped says what is left out)
     c.train.region_cells = 0
