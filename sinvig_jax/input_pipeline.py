@@ -841,9 +841,14 @@ class _BucketedBatchIterator(grain.DatasetIterator):
 class TrainIterator(grain.DatasetIterator):
     """The training batches: a grain iterator that also counts skipped records (checkpointable)."""
 
-    def __init__(self, parent: grain.DatasetIterator, sources: Sequence[tuple[str, float, int]]):
+    def __init__(self, parent: grain.DatasetIterator, sources: Sequence[tuple[str, float, int]],
+                 files: Mapping[str, Mapping[str, int]] | None = None):
         super().__init__(parent)
         self.sources = list(sources)  # (name, epochs per round, length)
+        # per source name: {"records": n, "bytes": file size}, saved with the state so that a resume
+        # on other files (a regenerated or grown split) is refused instead of silently reading
+        # other batches than the run it continues
+        self.files = {k: dict(v) for k, v in (files or {}).items()}
         self.counters = dict.fromkeys(COUNTER_NAMES, 0)
 
     def __next__(self) -> dict[str, np.ndarray]:
@@ -854,9 +859,21 @@ class TrainIterator(grain.DatasetIterator):
         return batch
 
     def get_state(self) -> dict[str, Any]:
-        return {"pipeline": self._parent.get_state(), "counters": dict(self.counters)}
+        return {"pipeline": self._parent.get_state(), "counters": dict(self.counters), "files": self.files}
 
     def set_state(self, state: dict[str, Any]) -> None:
+        """Restores a position saved by get_state. ValueError when the state was saved on other source
+        files (another record count or byte size; states saved before the files were recorded are not
+        checked): the position indexes a shuffle of those files, so the batches would not be the ones
+        the saved run went on to read."""
+        then = state.get("files")
+        if then and self.files and then != self.files:
+            changed = [f"{name}: {_describe(then.get(name))} then, {_describe(self.files.get(name))} now"
+                       for name in sorted(set(then) | set(self.files)) if then.get(name) != self.files.get(name)]
+            raise ValueError("the training data changed since this iterator state was saved (" + "; ".join(changed)
+                             + "): resuming would read other batches than the run it continues. Resume on the "
+                             "files it was trained on, or start a new workdir (train.init_from= starts from "
+                             "its weights)")
         self._parent.set_state(state["pipeline"])
         self.counters = {k: int(state["counters"].get(k, 0)) for k in COUNTER_NAMES}
 
@@ -866,6 +883,10 @@ class TrainIterator(grain.DatasetIterator):
 
     def __str__(self) -> str:
         return f"TrainIterator(sources={self.sources})"
+
+
+def _describe(entry: Mapping[str, int] | None) -> str:
+    return "absent" if entry is None else f"{entry['records']} records in {entry['bytes']} bytes"
 
 
 def _process(process_index: int | None, process_count: int | None) -> tuple[int, int]:
@@ -965,7 +986,8 @@ def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int |
         # buffer a window so that the read overlaps the training steps on the previous one.
         per_worker = 2 if buckets is None else max(2, buckets[0])
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=per_worker))
-    train_it = TrainIterator(iter(it), [(n, w, ln) for (n, w, _), ln in zip(sources, lengths, strict=True)])
+    files = {n: {"records": ln, "bytes": os.path.getsize(p)} for n, p, ln in zip(names, paths, lengths, strict=True)}
+    train_it = TrainIterator(iter(it), [(n, w, ln) for (n, w, _), ln in zip(sources, lengths, strict=True)], files)
     log.info("mixture: %s (weights are epochs per round: a bigger file takes a bigger share)", ", ".join(
         f"{name} {n} records x {w:g} = {100 * w * n / train_it.examples_per_round:.1f}% of examples"
         for name, w, n in train_it.sources))

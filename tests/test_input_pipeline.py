@@ -300,6 +300,31 @@ def test_state_restores_the_next_batch(tokenizer, tmp_path, hflip):
     _equal(next(again), want)
 
 
+def test_state_refused_on_changed_files_and_kept_on_identical_ones(tokenizer, tmp_path):
+    _write(tmp_path / "a.arrayrecord", 10, "a")
+    _write(tmp_path / "b.arrayrecord", 6, "b")
+    cfg = _config(tmp_path, {"a": 1.0, "b": 1.0}, batch=4)
+    it = ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+    _take(it, 3)
+    state = json.loads(json.dumps(it.get_state()))
+    want = next(it)
+    size_a = (tmp_path / "a.arrayrecord").stat().st_size
+
+    _write(tmp_path / "a.arrayrecord", 10, "a")  # rewritten byte for byte (a regenerated world): resumes
+    again = ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+    again.set_state(state)
+    _equal(next(again), want)
+
+    _write(tmp_path / "a.arrayrecord", 12, "a")  # grown: the saved position indexes another shuffle
+    grown = ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+    with pytest.raises(ValueError, match=rf"training data changed .*a: 10 records in {size_a} bytes then, "
+                                         r"12 records in \d+ bytes now\): resuming would read other batches"):
+        grown.set_state(state)
+    assert "b:" not in str(pytest.raises(ValueError, grown.set_state, state).value)  # only what changed
+    older = {k: v for k, v in state.items() if k != "files"}  # a state saved before the files were recorded
+    grown.set_state(older)
+
+
 def test_grain_orbax_handler_round_trip(tokenizer, tmp_path):
     from etils import epath
 
