@@ -503,7 +503,8 @@ def check_resumable(saved: dict[str, Any], config: ml_collections.ConfigDict, wo
     leave the shapes alone, silently continue a different model. Fields present in only one of the
     two (a config from an older version) are not compared. Nor is another optimiser (`optim.name`):
     its state has another structure. Other sections (steps, data, the optimiser's settings) may change
-    between runs, e.g. a longer schedule."""
+    between runs, e.g. a longer schedule; the data's files may not (`TrainIterator.set_state` refuses
+    a saved position on other files)."""
     name_then, name_now = saved.get("optim", {}).get("name"), config.optim.get("name")
     if name_then is not None and name_then != name_now:
         raise ValueError(f"workdir {workdir!r} holds a checkpoint (step {step}) trained with optim.name="
