@@ -54,12 +54,12 @@ def row(workdir: str) -> str:
     cells = [pct(vg and vg["success_rate"]), pct(base and base["success_rate"])]
     by = (vg or {}).get("by_clue") or {}
 
-    def group(kind: str, name: str) -> str:
+    def group(kind: str, name: str, with_n: bool = True) -> str:
         g = by.get(kind, {}).get(name)
-        return f"{100 * g['success_rate']:.1f} ({g['n']})" if g else "-"
+        return "-" if g is None else pct(g["success_rate"]) + (f" ({g['n']})" if with_n else "")
 
     cells.append(group("initial_candidates", "1"))
-    cells.append(" / ".join(group("deciding_clue", c).split(" ")[0] for c in CLUES))
+    cells.append(" / ".join(group("deciding_clue", c, with_n=False) for c in CLUES))
     cells.append(group("held_out", "none"))
     vv = val.get("mt_vg")
     if vg and vv:  # pooled over the two held-out splits' dialogues

@@ -842,13 +842,14 @@ class TrainIterator(grain.DatasetIterator):
     """The training batches: a grain iterator that also counts skipped records (checkpointable)."""
 
     def __init__(self, parent: grain.DatasetIterator, sources: Sequence[tuple[str, float, int]],
-                 files: Mapping[str, Mapping[str, int]] | None = None):
+                 file_bytes: Mapping[str, int] | None = None):
         super().__init__(parent)
         self.sources = list(sources)  # (name, epochs per round, length)
         # per source name: {"records": n, "bytes": file size}, saved with the state so that a resume
         # on other files (a regenerated or grown split) is refused instead of silently reading
         # other batches than the run it continues
-        self.files = {k: dict(v) for k, v in (files or {}).items()}
+        self.files = {name: {"records": n, "bytes": int(file_bytes[name])}
+                      for name, _, n in self.sources} if file_bytes else {}
         self.counters = dict.fromkeys(COUNTER_NAMES, 0)
 
     def __next__(self) -> dict[str, np.ndarray]:
@@ -986,8 +987,8 @@ def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int |
         # buffer a window so that the read overlaps the training steps on the previous one.
         per_worker = 2 if buckets is None else max(2, buckets[0])
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=per_worker))
-    files = {n: {"records": ln, "bytes": os.path.getsize(p)} for n, p, ln in zip(names, paths, lengths, strict=True)}
-    train_it = TrainIterator(iter(it), [(n, w, ln) for (n, w, _), ln in zip(sources, lengths, strict=True)], files)
+    train_it = TrainIterator(iter(it), [(n, w, ln) for (n, w, _), ln in zip(sources, lengths, strict=True)],
+                             {n: os.path.getsize(p) for n, p in zip(names, paths, strict=True)})
     log.info("mixture: %s (weights are epochs per round: a bigger file takes a bigger share)", ", ".join(
         f"{name} {n} records x {w:g} = {100 * w * n / train_it.examples_per_round:.1f}% of examples"
         for name, w, n in train_it.sources))

@@ -348,6 +348,7 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
     # terms (`loss_terms`); the weights are constants of the step unless `hp` brings them (loss_hparams)
     const_weights = loss_hparams(config)
     const_scale = task_loss_scale(config)  # None (all 1): no scaling in the constants' program
+    const_scale = None if const_scale is None else jnp.asarray(const_scale)
 
     def train_step(state: TrainState, batch: dict[str, jax.Array], hp: dict[str, jax.Array] | None = None
                    ) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -355,10 +356,10 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
         # numbers and the loss weights as inputs of the compiled step, not constants in it (one program
         # for a sweep's arms); None: those of `tx` / `schedule` / the config
         tx_, schedule_ = (tx, schedule) if hp is None else optim.make_optimizer(config.optim, 0, hp)
-        lw = hp if hp is not None and "task_scale" in hp else const_weights
+        traced = hp is not None and "task_scale" in hp
+        lw = hp if traced else const_weights
         term_weights = {"token": 1.0, **{t: lw[f"loss_{t}"] for t in LOSS_TERM_WEIGHTS}}
-        task_scale = (hp["task_scale"] if hp is not None and "task_scale" in hp
-                      else None if const_scale is None else jnp.asarray(const_scale))
+        task_scale = hp["task_scale"] if traced else const_scale
 
         rng = jax.random.fold_in(jax.random.key(seed + 1), state.step)
         weights = (batch["dec_targets"] > 0).astype(jnp.float32)
