@@ -27,6 +27,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.shuffle_seed = 0
     # training: the Guesser's task weight times this on records with a 'no' answer (tabletop meta)
     c.data.negation_guesser_weight = 1.0
+    # with model.relation_head: the near targets name each landmark by its label or, 'descriptions',
+    # by its colour and label where the records carry colours (input_pipeline.relation_targets)
+    c.data.near_words = "labels"
     c.data.hflip = 0.0  # training: probability of mirroring an example (image, boxes, left/right words)
     # Length-bucketed training batches (input_pipeline "Length buckets"): windows of bucket_window
     # batches sorted by text length, each batch's text cut to the smallest bucket >= its longest row.

@@ -649,6 +649,38 @@ def test_relation_targets_rank_each_label_and_name_what_each_object_is_nearest_t
     np.testing.assert_array_equal(ex["region_near"], t["region_near"])
 
 
+def test_near_targets_name_landmarks_by_description(tokenizer):
+    """data.near_words='descriptions': the near targets name a landmark by its colour and label, so the
+    cup near the black ball and the cup near the red one differ (by label alone both say 'ball');
+    records without colours keep their labels; an unknown setting is refused by name."""
+    # 48x16 on a 4x4 grid (cells 12 px wide): cups at x 4 and 44, a black ball at x 16 and a red ball at
+    # x 32 (y 2, each in its own cell)
+    xs, labels = [4, 44, 16, 32], ["cup", "cup", "ball", "ball"]
+    colours = ["blue", "blue", "black", "red"]
+    meta = {"scene": {"objects": [{"colour": c, "category": x} for c, x in zip(colours, labels, strict=True)]}}
+    rec = _record(image=_png(48, 16), width=48, height=16, boxes=[[x - 2, 1, x + 2, 3] for x in xs],
+                  labels=labels, target=0, meta=meta)
+    owner = ip.cell_objects(rec, 4)
+    cells = [int(np.flatnonzero(owner == i)[0]) for i in range(4)]
+    pieces = lambda t, i: [int(x) for x in t["region_near"][cells[i]] if x]  # noqa: E731
+    bag = lambda *names: list(dict.fromkeys(sum((tokenizer.encode(n) for n in names), [])))[: ip.REGION_WORDS]  # noqa: E731
+    by_label = ip.relation_targets(rec, tokenizer, owner)
+    by_desc = ip.relation_targets(rec, tokenizer, owner, near_words="descriptions")
+    # each cup is the nearest cup to the other one; the left cup is the nearest cup to the black ball
+    # and the right one to the red ball; by label both cups are near "cup" and "ball"
+    assert pieces(by_label, 0) == pieces(by_label, 1) == bag("cup", "ball")
+    assert pieces(by_desc, 0) == bag("blue cup", "black ball") and pieces(by_desc, 1) == bag("blue cup", "red ball")
+    # the black ball is the nearest ball to the left cup and to the red ball, the red one to the right
+    # cup and to the black ball
+    assert pieces(by_desc, 2) == bag("blue cup", "red ball") and pieces(by_desc, 3) == bag("blue cup", "black ball")
+    np.testing.assert_array_equal(by_desc["region_rank"], by_label["region_rank"])
+    bare = _record(image=_png(48, 16), width=48, height=16, boxes=rec.boxes, labels=labels, target=0)
+    np.testing.assert_array_equal(
+        ip.relation_targets(bare, tokenizer, owner, near_words="descriptions")["region_near"], by_label["region_near"])
+    with pytest.raises(ValueError, match=r"config.data.near_words must be one of \('labels', 'descriptions'\)"):
+        ip.relation_targets(rec, tokenizer, owner, near_words="colours")
+
+
 # -- horizontal flips ----------------------------------------------------------------------------
 def test_mirror_text_swaps_sides_only():
     assert ip.mirror_text("is it the one on the left?") == "is it the one on the right?"

@@ -438,3 +438,47 @@ def test_qk_norm_relu2_and_zero_init_out(batch):
     assert max_diff(FeedForward(16).apply({"params": p}, x), expected) > 1e-3  # GELU is another function
     with pytest.raises(ValueError, match=r"model.ffn_activation 'swish': expected one of \('gelu', 'relu2'\)"):
         FeedForward(16, activation="swish").init(jax.random.key(1), x)
+
+
+def test_image_stage_and_attribute_heads(batch):
+    """model.image_layers runs image-only layers before the text joins (named image_layer_{i}, on
+    Muon, stacked as image_layers under scan with the same logits), and attribute_heads='image' makes
+    the word, box, rank and near heads read that stage: they no longer depend on the prompt, while the
+    pointer and candidate heads still do. With the default 'final' they do depend on it; an unknown
+    place is refused by name."""
+    from sinvig_jax import optim
+
+    images, enc, dec = batch
+    other = jnp.where(enc > 0, (enc + 7) % (VOCAB - 4) + 4, 0)  # another prompt, same padding
+    heads = dict(region_heads=True, candidate_head=True, relation_head=True, dropout=0.0, drop_path=0.0,
+                 vocab_size=1104)  # the region heads' targets are location bins
+    outs = {}
+    for where, layers in (("final", 0), ("image", 1)):
+        model = build_model(tiny_config(**heads, image_layers=layers, attribute_heads=where))
+        params = jax.jit(lambda r, m=model: init_variables(m, r))(jax.random.key(0, impl="rbg"))["params"]
+        rng = np.random.default_rng(0)  # zero-initialised branches aside, every head sees its input
+        params = jax.tree.map(lambda x, g=rng: x + 0.05 * jnp.asarray(g.normal(size=x.shape), x.dtype), params)
+        run = jax.jit(lambda p, t, m=model: m.apply({"params": p}, images, t, dec, method=m.forward_with_regions))
+        outs[where] = [run(params, t) for t in (enc, other)]
+        plain = jax.jit(lambda p, m=model: m.apply({"params": p}, images, enc, dec))(params)
+        assert max_diff(plain, outs[where][0][0]) < 1e-5  # inference is the same model
+        if layers:
+            assert {"image_layer_0", "image_stage_ln"} <= set(params["encoder"])
+            dims = optim.muon_dimension_numbers(params)["encoder"]["image_layer_0"]
+            assert dims["self_attn"]["query"]["kernel"] is not None and dims["ffn"]["wi"]["kernel"] is not None
+            scanned = build_model(tiny_config(**heads, image_layers=layers, attribute_heads=where, scan=True))
+            stacked = stack_layer_params(params)
+            assert "image_layers" in stacked["encoder"] and "image_layer_0" not in stacked["encoder"]
+            out = jax.jit(lambda p, m=scanned: m.apply({"params": p}, images, enc, dec))(stacked)
+            assert max_diff(out, plain) < 1e-5
+        else:
+            assert not {"image_layer_0", "image_stage_ln"} & set(params["encoder"])
+    # (logits, words, bins, target, cand, rank, near) for the two prompts
+    for i in (1, 2, 5, 6):  # words, bins, rank, near
+        assert max_diff(outs["image"][0][i], outs["image"][1][i]) == 0.0
+        assert max_diff(outs["final"][0][i], outs["final"][1][i]) > 1e-4
+    for i in (0, 3, 4):  # logits, pointer, candidates
+        assert max_diff(outs["image"][0][i], outs["image"][1][i]) > 1e-4
+    bad = build_model(tiny_config(**heads, attribute_heads="middle"))
+    with pytest.raises(ValueError, match=r"model.attribute_heads must be one of \('final', 'image'\), got 'middle'"):
+        jax.eval_shape(lambda r: init_variables(bad, r), jax.random.key(0))

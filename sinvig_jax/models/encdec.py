@@ -23,6 +23,7 @@ Usage:
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -44,18 +45,19 @@ from sinvig_jax.models.resnet import ResNet, resnet_stride
 PAD_ID = 0  # as sinvig_jax.tokenizer.PAD_ID / BIN_OFFSET / NUM_BINS (kept local: models do not
 BIN_OFFSET, NUM_BINS = 4, 1000  # import the data stack)
 RELATION_RANKS = 4  # as sinvig_jax.input_pipeline.RELATION_RANKS
+ATTRIBUTE_HEADS = ("final", "image")  # where the prompt-independent region heads read (config.attribute_heads)
 pos_init = nn.initializers.normal(stddev=0.02)
 
 
 def _layer_stack(layer_cls: type[nn.Module], config: Any, num_layers: int, rate_index: int,
-                 num_args: int, **layer_kw: Any) -> Callable[..., jnp.ndarray]:
+                 num_args: int, prefix: str = "layer", **layer_kw: Any) -> Callable[..., jnp.ndarray]:
     """Returns run(x, *args) applying `num_layers` layers as layer(x, *args') where args' is args
     with the layer's drop-path rate inserted at `rate_index` (all other args are shared).
 
     config.remat wraps each layer in nn.remat (nothing saved: activations recomputed in backward);
-    config.scan runs one nn.scan over the layers named `layers`, so params get a leading layer
+    config.scan runs one nn.scan over the layers named `{prefix}s`, so params get a leading layer
     axis and the cache a layer axis at position 1 (the batch stays first for beam search);
-    otherwise the layers are `layer_{i}`.
+    otherwise the layers are `{prefix}_{i}`.
     """
     cls = layer_cls
     if config.remat:
@@ -67,13 +69,13 @@ def _layer_stack(layer_cls: type[nn.Module], config: Any, num_layers: int, rate_
         in_axes = tuple(0 if i == rate_index else nn.broadcast for i in range(num_args))
         stack = nn.scan(cls, variable_axes={"params": 0, "cache": 1},
                         split_rngs={"params": True, "dropout": True}, in_axes=in_axes,
-                        length=num_layers)(config, name="layers", **layer_kw)
+                        length=num_layers)(config, name=f"{prefix}s", **layer_kw)
 
         def run_scanned(x: jnp.ndarray, *args: Any) -> jnp.ndarray:
             return stack(x, *insert(args, jnp.asarray(rates, jnp.float32)))[0]
 
         return run_scanned
-    layers = [cls(config, name=f"layer_{i}", **layer_kw) for i in range(num_layers)]
+    layers = [cls(config, name=f"{prefix}_{i}", **layer_kw) for i in range(num_layers)]
 
     def run_loop(x: jnp.ndarray, *args: Any) -> jnp.ndarray:
         for layer, rate in zip(layers, rates, strict=True):
@@ -90,8 +92,11 @@ class Encoder(nn.Module):
     shared_embed: nn.Module
 
     @nn.compact
-    def __call__(self, feats: jnp.ndarray, tokens: jnp.ndarray, *, train: bool = False
-                 ) -> tuple[jnp.ndarray, jnp.ndarray]:
+    def __call__(self, feats: jnp.ndarray, tokens: jnp.ndarray, *, train: bool = False,
+                 with_image_stage: bool = False) -> tuple[jnp.ndarray, ...]:
+        """-> (enc_out, mask), and with `with_image_stage` the image stage's tokens [B, h*w, D] as well:
+        the image tokens after the `image_layers` image-only layers, before the text joins them,
+        layer-normed (what config.attribute_heads='image' reads)."""
         c = self.config
         dtype, param_dtype = jnp.dtype(c.dtype), jnp.dtype(c.param_dtype)
         d = c.d_model
@@ -115,6 +120,12 @@ class Encoder(nn.Module):
             feats.astype(dtype))
         img = img + (row[:h, None, :] + col[None, :w, :] + type_embed[1]).astype(dtype)
         img = layer_norm("image_ln", dtype, param_dtype)(img.reshape(b, h * w, d))
+        if c.get("image_layers", 0):  # the image tokens among themselves first: a visual context stage
+            img_rel = encoder_rel_index(h, w, grid, 0) if c.get("rel_pos_bias", False) else None
+            run_img = _layer_stack(EncoderLayer, c, c.image_layers, 1, 3, prefix="image_layer",
+                                   deterministic=not train, image_grid=grid)
+            img = run_img(img, jnp.ones((b, 1, 1, h * w), bool), img_rel)
+        stage = layer_norm("image_stage_ln", dtype, param_dtype)(img) if with_image_stage else None
         txt = self.shared_embed(tokens) + (text_pos[: tokens.shape[1]] + type_embed[0]).astype(
             dtype)
         txt = layer_norm("text_ln", dtype, param_dtype)(txt)
@@ -127,7 +138,8 @@ class Encoder(nn.Module):
         run = _layer_stack(EncoderLayer, c, c.enc_layers, 1, 3, deterministic=not train,
                            image_grid=grid)
         x = run(x, mask[:, None, None, :], rel_index)
-        return layer_norm("final_ln", dtype, param_dtype)(x), mask
+        out = layer_norm("final_ln", dtype, param_dtype)(x)
+        return (out, mask, stage) if with_image_stage else (out, mask)
 
 
 def bin_position_inits(embedding: jnp.ndarray, grid: int) -> tuple[Callable, Callable]:
@@ -292,17 +304,15 @@ class EncoderDecoder(nn.Module):
 
     def __call__(self, images: jnp.ndarray, enc_tokens: jnp.ndarray, dec_inputs: jnp.ndarray,
                  *, train: bool = False) -> jnp.ndarray:
-        enc_out, enc_mask = self.encode(images, enc_tokens, train=train)
-        if self.config.get("region_heads", False) and self.is_initializing():
-            self.region_logits(enc_out, images.shape[1])  # create the heads' params at init
-            if self.config.get("candidate_head", False):
-                self.candidate_logits(enc_out, images.shape[1])
-            if self.config.get("relation_head", False):
-                self.relation_logits(enc_out, images.shape[1])
+        if self.config.get("region_heads", False) and self.is_initializing():  # create the heads' params
+            enc_out, enc_mask, attr = self._encode_for_heads(images, enc_tokens, train=train)
+            self._region_outputs(enc_out, attr, images.shape[1], None)
+        else:
+            enc_out, enc_mask = self.encode(images, enc_tokens, train=train)
         return self.decode(dec_inputs, enc_out, enc_mask, train=train)
 
-    def region_logits(self, enc_out: jnp.ndarray, image_size: int, cells: jnp.ndarray | None = None
-                      ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    def region_logits(self, enc_out: jnp.ndarray, image_size: int, cells: jnp.ndarray | None = None,
+                      attr_tokens: jnp.ndarray | None = None) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
         """Dense grounding heads on the encoder's image tokens (config.region_heads; training only).
 
         -> (word_logits float32 [B, N, V] over the tied vocabulary: the words of the object
@@ -317,9 +327,15 @@ class EncoderDecoder(nn.Module):
         cells int32 [B, K] (optional): word and bin logits for those cells only ([B, K, V] and
         [B, K, 4, NUM_BINS]; the pointer stays over all N): the cells that hold objects
         (train.select_region_cells), a few of the N, where those two heads cost most of their FLOPs.
+
+        attr_tokens [B, N, D] (optional): the tokens the word and box heads read instead of the
+        encoder's image tokens (config.attribute_heads='image': the image stage's, `_attribute_tokens`);
+        the pointer always reads the encoder's, since it depends on the prompt.
         """
         img = self._image_tokens(enc_out, image_size)
         target = self.region_target_proj(img)[..., 0].astype(jnp.float32)
+        if attr_tokens is not None:
+            img = attr_tokens
         if cells is not None:
             img = jnp.take_along_axis(img, cells[..., None], axis=1)
         b, n, d = img.shape
@@ -338,16 +354,17 @@ class EncoderDecoder(nn.Module):
         predictor need too."""
         return self.region_cand_proj(self._image_tokens(enc_out, image_size))[..., 0].astype(jnp.float32)
 
-    def relation_logits(self, enc_out: jnp.ndarray, image_size: int, cells: jnp.ndarray | None = None
-                        ) -> tuple[jnp.ndarray, jnp.ndarray]:
+    def relation_logits(self, enc_out: jnp.ndarray, image_size: int, cells: jnp.ndarray | None = None,
+                        attr_tokens: jnp.ndarray | None = None) -> tuple[jnp.ndarray, jnp.ndarray]:
         """Relation head (config.relation_head, with region_heads; training only), on the grid cells or on
         `cells` [B, K] as `region_logits`: (rank_logits float32 [B, K, 2, RELATION_RANKS], the rank of
         the cell's object among the objects of its label from the left and from the right; near_logits
         float32 [B, K, V] over the tied vocabulary, the labels of the objects it is the nearest of its
         label to). What the ordinal and proximity clues ("the second cup from the left", "the cup near
         the bowl") ask of a cell, as a property of the cell that the prompt's words can then select,
-        as the word head does for colours and categories (input_pipeline.relation_targets)."""
-        img = self._image_tokens(enc_out, image_size)
+        as the word head does for colours and categories (input_pipeline.relation_targets).
+        `attr_tokens` as in `region_logits`: the tokens read instead of the encoder's image tokens."""
+        img = self._image_tokens(enc_out, image_size) if attr_tokens is None else attr_tokens
         if cells is not None:
             img = jnp.take_along_axis(img, cells[..., None], axis=1)
         b, n, _ = img.shape
@@ -366,12 +383,32 @@ class EncoderDecoder(nn.Module):
         """`__call__` plus `region_logits` (on `region_cells` if given) from the same encoder pass:
         (logits, word_logits, bin_logits, target_logits), then candidate_logits with
         config.candidate_head, then relation_logits (on `region_cells`) with config.relation_head."""
-        enc_out, enc_mask = self.encode(images, enc_tokens, train=train)
-        cands = (self.candidate_logits(enc_out, images.shape[1]),) if self.config.get("candidate_head", False) else ()
-        rels = (self.relation_logits(enc_out, images.shape[1], region_cells)
-                if self.config.get("relation_head", False) else ())
+        enc_out, enc_mask, attr = self._encode_for_heads(images, enc_tokens, train=train)
         return (self.decode(dec_inputs, enc_out, enc_mask, train=train),
-                *self.region_logits(enc_out, images.shape[1], region_cells), *cands, *rels)
+                *self._region_outputs(enc_out, attr, images.shape[1], region_cells))
+
+    def _encode_for_heads(self, images: jnp.ndarray, enc_tokens: jnp.ndarray, *, train: bool
+                          ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray | None]:
+        """`encode`, plus the tokens the prompt-independent heads (words, box, rank, near) read:
+        None for the encoder's own image tokens (config.attribute_heads='final'), or the image
+        stage's (attribute_heads='image': after model.image_layers, before the text joins). There
+        the heads ask the image side to know each object's colour, category, box and relations on
+        its own, and leave the joint layers to match the prompt against them."""
+        where = self.config.get("attribute_heads", "final")
+        if where not in ATTRIBUTE_HEADS:
+            raise ValueError(f"model.attribute_heads must be one of {ATTRIBUTE_HEADS}, got {where!r}")
+        feats = self.resnet(images, train=train)
+        if where == "final":
+            return (*self.encoder(feats, enc_tokens, train=train), None)
+        return self.encoder(feats, enc_tokens, train=train, with_image_stage=True)
+
+    def _region_outputs(self, enc_out: jnp.ndarray, attr: jnp.ndarray | None, image_size: int,
+                        cells: jnp.ndarray | None) -> tuple[jnp.ndarray, ...]:
+        """The region heads' logits in `forward_with_regions`' order."""
+        c = self.config
+        cands = (self.candidate_logits(enc_out, image_size),) if c.get("candidate_head", False) else ()
+        rels = self.relation_logits(enc_out, image_size, cells, attr) if c.get("relation_head", False) else ()
+        return (*self.region_logits(enc_out, image_size, cells, attr), *cands, *rels)
 
 
 def build_model(model_config: ml_collections.ConfigDict) -> EncoderDecoder:
@@ -436,12 +473,14 @@ def make_tokens_to_logits(model: EncoderDecoder, params: Any
 
 def stack_layer_params(params: Any) -> Any:
     """Plain (config.scan=False) params -> scanned layout: layer_{i} subtrees stacked into
-    `layers` with a leading layer axis (for checkpoint conversion and tests)."""
+    `layers` with a leading layer axis, and the encoder's image_layer_{i} into `image_layers`
+    (for checkpoint conversion and tests)."""
     out = dict(params)
-    for part in ("encoder", "decoder"):
-        sub = dict(params[part])
-        names = sorted((k for k in sub if k.startswith("layer_")), key=lambda k: int(k[6:]))
-        layers = [sub.pop(k) for k in names]
-        sub["layers"] = jax.tree.map(lambda *xs: jnp.stack(xs), *layers)
+    for part, prefix in (("encoder", "layer"), ("encoder", "image_layer"), ("decoder", "layer")):
+        sub = dict(out[part])
+        names = sorted((k for k in sub if re.fullmatch(rf"{prefix}_\d+", k)), key=lambda k: int(k.rsplit("_", 1)[1]))
+        if names:
+            layers = [sub.pop(k) for k in names]
+            sub[f"{prefix}s"] = jax.tree.map(lambda *xs: jnp.stack(xs), *layers)
         out[part] = sub
     return out

@@ -69,6 +69,13 @@ def _base() -> ml_collections.ConfigDict:
     c.region_heads = False  # dense grounding heads on the image tokens, trained by train.region_loss_weight
     c.candidate_head = False  # with region_heads: per cell, still a candidate after the prompt's dialogue?
     c.relation_head = False  # with region_heads: per cell, its rank among its label's objects and what it is nearest to
+    # Self-attention layers over the image tokens alone, before the text joins them (0 = none, as OFA):
+    # a visual context stage in which cells can compare themselves with each other
+    c.image_layers = 0
+    # with region_heads: where the prompt-independent heads (words, box, rank, near) read the image
+    # tokens: 'final' (the encoder's output, with the pointer and candidate heads) or 'image' (the
+    # image stage's output, after image_layers, before the joint layers)
+    c.attribute_heads = "final"
     c.coord_channels = False  # CoordConv x/y input planes for the ResNet (models/resnet.py)
     c.rel_pos_bias = False  # OFA's per-layer relative-position bias tables (models/layers.py)
     c.qk_norm = False  # RMSNorm on each head's queries and keys (models/layers.py)
