@@ -486,7 +486,7 @@ def relation_targets(record: rec_lib.Record, tok: tk.Tokenizer, owner: np.ndarra
     held = np.flatnonzero(owner >= 0)
     rank[held] = obj_rank[owner[held]]
     for cell in held:
-        ids = list(dict.fromkeys(t for j in sorted(nearest_to[owner[cell]]) for t in pieces[names[j]]))[:max_words]
+        ids = list(dict.fromkeys(t for j in nearest_to[owner[cell]] for t in pieces[names[j]]))[:max_words]
         near[cell, : len(ids)] = ids
     return {"region_rank": rank, "region_near": near}
 

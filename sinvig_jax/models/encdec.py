@@ -329,7 +329,7 @@ class EncoderDecoder(nn.Module):
         (train.select_region_cells), a few of the N, where those two heads cost most of their FLOPs.
 
         attr_tokens [B, N, D] (optional): the tokens the word and box heads read instead of the
-        encoder's image tokens (config.attribute_heads='image': the image stage's, `_attribute_tokens`);
+        encoder's image tokens (config.attribute_heads='image': the image stage's, `_encode_for_heads`);
         the pointer always reads the encoder's, since it depends on the prompt.
         """
         img = self._image_tokens(enc_out, image_size)
@@ -397,10 +397,9 @@ class EncoderDecoder(nn.Module):
         where = self.config.get("attribute_heads", "final")
         if where not in ATTRIBUTE_HEADS:
             raise ValueError(f"model.attribute_heads must be one of {ATTRIBUTE_HEADS}, got {where!r}")
-        feats = self.resnet(images, train=train)
         if where == "final":
-            return (*self.encoder(feats, enc_tokens, train=train), None)
-        return self.encoder(feats, enc_tokens, train=train, with_image_stage=True)
+            return (*self.encode(images, enc_tokens, train=train), None)
+        return self.encoder(self.resnet(images, train=train), enc_tokens, train=train, with_image_stage=True)
 
     def _region_outputs(self, enc_out: jnp.ndarray, attr: jnp.ndarray | None, image_size: int,
                         cells: jnp.ndarray | None) -> tuple[jnp.ndarray, ...]:
