@@ -86,8 +86,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # WorldConfig.p_refer_selector) teach the relation head's clues in the request: three seeds, test
     # MT-VG 68.6 / 68.4 / 68.2% against 65.8 / 61.4 / 64.8% with attribute requests only, the order
     # clue 60-63% against 41-57%, val 65.7 / 64.7 / 63.3% against 68.3 / 61.3 / 63.0% (BENCHMARKS.md).
-    c.data.mixture = {"train": 1.0, "refer": 1.0}
-    c.data.source_tasks = {"refer": {"guesser": 1.0, "detection": 1.0}}
+    c.data.mixture = {"train": 1.0, "refer": 1.0, "twins": 0.0}
+    c.data.source_tasks = {"refer": {"guesser": 1.0, "detection": 1.0},
+                           "twins": {"guesser": 2.0, "questioner": 1.0, "oracle_answer": 1.0, "stop": 1.0}}
     c.data.val = "val"
     c.data.batch_size = 32
     c.data.num_workers = 1  # decode/tokenise in a grain worker, off the trainer's process

@@ -664,10 +664,10 @@ class _ToExample:
         self.names = list(names)
         self.sources = [grain.sources.ArrayRecordDataSource([p]) for p in paths]
         self.tok, self.config, self.seed = tok, config, int(seed)
-        unknown = set(_source_tasks(config)) - set(self.names)
+        unknown = set(_source_tasks(config)) - set(dict(config.data.mixture))  # weight 0 is known, off
         if unknown:
             raise ValueError(f"config.data.source_tasks names {sorted(unknown)}, which are not mixture "
-                             f"sources {self.names}")
+                             f"sources {sorted(dict(config.data.mixture))}")
         self.weights = [task_weights(config, n) for n in self.names]
         for n, w in zip(self.names, self.weights, strict=True):
             if not w:

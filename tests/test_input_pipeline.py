@@ -268,6 +268,10 @@ def test_source_tasks_override_the_task_weights_per_source(tokenizer, tmp_path):
     cfg.data.source_tasks = {"nope": {"guesser": 1.0}}
     with pytest.raises(ValueError, match="not mixture sources"):
         ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+    # a source listed at weight 0 (off, its file need not exist) may keep its task weights
+    cfg.data.mixture = {**dict(cfg.data.mixture), "off": 0.0}
+    cfg.data.source_tasks = {"refer": {"guesser": 1.0}, "off": {"guesser": 1.0}}
+    assert len(_take(ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1), 1)) == 1
     cfg.data.source_tasks = {"refer": {"guesser": 0.0}}
     with pytest.raises(ValueError, match="no task enabled for mixture source 'refer'"):
         ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)

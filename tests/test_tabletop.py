@@ -314,3 +314,57 @@ def test_user_survives_random_questions():
             text = " ".join(rng.choice(words, int(rng.integers(1, 9))))
             assert isinstance(user.answer(text), str)
             assert ex.target in user.candidates
+
+
+def test_twins_answer_a_turn_the_other_way_and_follow_it(train, tmp_path):
+    """A twin keeps the scene, request, earlier turns and question; its answer says something else
+    (the other polarity, another value), its target is another object that answer fits, and replaying
+    the world's semantics over its turns ends at that target (so the input pipeline's candidate
+    targets stay right)."""
+    from data_pipelines.records import read_records, write_records
+    from data_pipelines.tabletop import twins
+    from data_pipelines.tabletop.semantics import Answer, answer_kind
+
+    recs = [ex.to_record() for ex in train]
+    by_id = {r.image_id: r for r in recs}
+    counts = {}
+    made = list(twins.twins(iter(recs), which="all", counts=counts))
+    assert counts["records"] == len(recs) and {"twin_yes", "twin_no", "twin_open"} <= set(counts)
+    for t in made:
+        r, k = by_id[t.meta["twin_of"]], t.meta["twin_turn"]
+        assert t.image_id == f"{r.image_id}-twin{k}"
+        assert t.image == r.image and t.request == r.request and np.array_equal(t.boxes, r.boxes)
+        assert t.turns[:k] == r.turns[:k] and t.turns[k][0] == r.turns[k][0] and t.target != r.target
+        old, new = r.meta["dialogue"][k], t.meta["dialogue"][k]
+        assert old["question"] == new["question"]
+        if answer_kind(old) == "open":
+            assert answer_kind(new) == "open" and new["answer"]["value"] != old["answer"]["value"]
+        else:
+            assert {answer_kind(old), answer_kind(new)} == {"yes", "no"}
+        scene, cands = scene_from_meta(t.meta), t.meta["candidates0"]
+        topics = []
+        for d in t.meta["dialogue"]:
+            q, a = Question.from_json(d["question"]), Answer(**d["answer"])
+            assert Question.from_json(q.to_json()) == q
+            cands = update(scene, cands, q, a)
+            assert cands == d["after"] and t.target in cands
+            topics.append(d["topic"])
+        assert cands == [t.target] and len(topics) == len(set(topics)) <= CFG.max_turns
+        assert len(t.turns) == len(t.meta["dialogue"])
+        t.validate(require_dialogue=True)
+    # the default, one twin per record at its last yes / no turn, is those of "all" at that turn
+    last = list(twins.twins(iter(recs)))
+    with_yn = [r for r in recs if twins.twin_turns(r.meta, "last")]
+    assert 0.5 * len(with_yn) < len(last) <= len(with_yn)
+    assert all(t.meta["twin_turn"] == twins.twin_turns(by_id[t.meta["twin_of"]].meta, "last")[0] for t in last)
+    assert [t.to_bytes() for t in twins.twins(iter(recs))] == [t.to_bytes() for t in last]  # deterministic
+    assert twins.twin(next(r for r in recs if not r.turns), np.random.default_rng(0)) is None
+    with pytest.raises(ValueError, match="twin turns"):
+        twins.twin_turns(recs[0].meta, "first")
+
+    write_records(tmp_path / "train.arrayrecord", recs)
+    assert twins.main(["--data", str(tmp_path), "--no-progress"]) == 0
+    out = list(read_records(tmp_path / "twins.arrayrecord"))
+    assert [o.to_bytes() for o in out] == [t.to_bytes() for t in last]
+    with pytest.raises(SystemExit, match="no such file"):
+        twins.main(["--data", str(tmp_path / "missing"), "--no-progress"])

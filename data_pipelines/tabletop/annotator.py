@@ -170,10 +170,12 @@ def candidate_questions(scene: Scene, target: int, cands: list[int], used: set[s
 
 
 def script_dialogue(scene: Scene, target: int, cands: list[int], style: str, rng: np.random.Generator,
-                    max_turns: int = 5) -> list[Turn] | None:
-    """Questions and answers until only the target is left; None if that is not reachable."""
+                    max_turns: int = 5, used: set[str] | None = None) -> list[Turn] | None:
+    """Questions and answers until only the target is left; None if that is not reachable.
+
+    `used`: topics already asked (a dialogue continued after earlier turns), never asked again."""
     turns: list[Turn] = []
-    used: set[str] = set()
+    used = set(used or ())
     while len(cands) > 1:
         if len(turns) >= max_turns:
             return None

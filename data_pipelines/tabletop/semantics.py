@@ -85,6 +85,11 @@ class Question:
         return {"kind": self.kind, "desc": self.desc.to_json(), "attr": self.attr, "direction": self.direction,
                 "options": list(self.options)}
 
+    @classmethod
+    def from_json(cls, d: dict) -> Question:
+        return cls(d["kind"], Description.from_json(d.get("desc") or {}), d.get("attr"), d.get("direction"),
+                   tuple(d.get("options") or ()))
+
 
 @dataclasses.dataclass(frozen=True)
 class Answer:
