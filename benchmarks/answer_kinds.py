@@ -9,6 +9,8 @@ dialogues of --splits together (greedy boxes with every turn, as MT-VG), grouped
 answer (`semantics.answer_kind`; "none" = no turns) and by style (the held-out formal style, whose
 words train never has, against the four training styles):
 
+(and "all, SPLIT": each split alone, whose `target` is its MT-VG success rate)
+
   n          dialogues
   target     share of boxes on the target (IoU > 0.5 with its box, as MT-VG counts)
   ruled_out  share on an object the last answer ruled out (a candidate before it, not after)
@@ -55,12 +57,12 @@ def landing(data: EvalData, boxes: np.ndarray) -> list[tuple[str, bool, str]]:
     return out
 
 
-def table(rows: list[tuple[str, bool, str]]) -> dict[str, dict[str, float]]:
+def table(rows: list[tuple[str, bool, str, str]]) -> dict[str, dict[str, float]]:
+    """rows: (kind, formal, where, split) -> {group: {n, target, ruled_out, other}}."""
     groups: dict[str, list[str]] = collections.defaultdict(list)
-    for kind, formal, where in rows:
-        for key in (kind, f"{kind}, {'formal' if formal else 'training styles'}"):
+    for kind, formal, where, split in rows:
+        for key in (kind, f"{kind}, {'formal' if formal else 'training styles'}", "all", f"all, {split}"):
             groups[key].append(where)
-        groups["all"].append(where)
     out = {}
     for key, ws in groups.items():
         c = collections.Counter(ws)
@@ -73,6 +75,7 @@ def main(argv=None) -> int:
     p.add_argument("checkpoints", nargs="+")
     p.add_argument("--data", default=None, help="dataset dir (default: each checkpoint config's data.dir)")
     p.add_argument("--splits", default="val,test")
+    p.add_argument("--max_records", type=int, default=None, help="the first N dialogues of each split")
     p.add_argument("--batch_size", type=int, default=64)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
@@ -81,10 +84,12 @@ def main(argv=None) -> int:
         role = load_role(ckpt)
         rows = []
         for split in a.splits.split(","):
-            data = EvalData.load(a.data or role.config.data.dir, split)
-            rows += landing(data, guesser_boxes(role, data, dialogue=True, beam_size=1, batch_size=a.batch_size))
+            data = EvalData.load(a.data or role.config.data.dir, split, a.max_records)
+            boxes = guesser_boxes(role, data, dialogue=True, beam_size=1, batch_size=a.batch_size)
+            rows += [(*x, split) for x in landing(data, boxes)]
         res[ckpt] = {"step": role.step, "groups": table(rows)}
-    keys = ["all"] + [k for kind in KINDS for k in (kind, f"{kind}, training styles", f"{kind}, formal")]
+    keys = ["all", *(f"all, {s}" for s in a.splits.split(","))]
+    keys += [k for kind in KINDS for k in (kind, f"{kind}, training styles", f"{kind}, formal")]
     print(f"Guesser boxes on {a.splits} together, by the last answer: on the target / on an object it ruled out\n")
     print("| last answer | " + " | ".join(f"{c} (step {r['step']})" for c, r in res.items()) + " |")
     print("|---" * (len(res) + 1) + "|")

@@ -90,7 +90,8 @@ def main(argv=None) -> int:
         res[split] = probe(role, EvalData.load(data_dir, split, a.max_records), batch_size=a.batch_size)
     print(f"Guesser of {a.checkpoint} (step {role.step}), colour + category requests for every object they "
           "single out, no dialogue:\n")
-    print("| split | scenes | requests (own target) | own target | other objects | other: on the scene's target | on some object |")
+    print("| split | scenes | requests (own target) | own target | other objects | other: on the scene's target "
+          "| on some object |")
     print("|---|---|---|---|---|---|---|")
     pct = lambda x: "-" if x is None else f"{100 * x:.1f}"  # noqa: E731
     for split, r in res.items():

@@ -27,6 +27,9 @@ def main(argv=None) -> dict:
     p.add_argument("--image-size", type=int)
     p.add_argument("--refer-selector", type=float, help="share of refer requests that are ordinal / relational")
     p.add_argument("--refer-gesture", type=float, help="share of refer requests that point (a gesture)")
+    p.add_argument("--twin-turns", choices=("none", "last", "yn", "all"),
+                   help="with train: which turns of its dialogues get a counterfactual twin in twins.arrayrecord "
+                        "(WorldConfig.twin_turns, default last)")
     p.add_argument("--splits", default=",".join(SPLITS), help="comma-separated subset of " + ",".join(SPLITS))
     p.add_argument("--update", action="store_true",
                    help="write only those of --splits that are missing from --out or were generated under other "
@@ -38,7 +41,8 @@ def main(argv=None) -> dict:
     cfg = WorldConfig.small() if a.small else WorldConfig()
     kw = {"seed": a.seed, "n_train": a.train, "n_val": a.val, "n_test": a.test, "n_unlabeled": a.unlabeled,
           "n_hri_per_subset": a.hri, "n_refer": a.refer, "image_size": a.image_size,
-          "p_refer_selector": a.refer_selector, "p_refer_gesture": a.refer_gesture}
+          "p_refer_selector": a.refer_selector, "p_refer_gesture": a.refer_gesture,
+          "twin_turns": None if a.twin_turns is None else "" if a.twin_turns == "none" else a.twin_turns}
     try:
         cfg = cfg.replace(**{k: v for k, v in kw.items() if v is not None})
     except ValueError as e:

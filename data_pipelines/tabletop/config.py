@@ -14,7 +14,12 @@ HRI_SUBSETS: tuple[str, ...] = ("scene", "human", "language")
 SPLIT_IDS: dict[str, int] = {name: i for i, name in enumerate(SPLITS)}
 # WorldConfig fields that shape one split only (besides the sizes, n_<split>): rewriting that split alone
 # under new values keeps the world consistent.
-SPLIT_ONLY_KNOBS: dict[str, tuple[str, ...]] = {"refer": ("p_refer_selector", "p_refer_gesture")}
+SPLIT_ONLY_KNOBS: dict[str, tuple[str, ...]] = {"refer": ("p_refer_selector", "p_refer_gesture"),
+                                                 "train": ("twin_turns",)}
+TWIN_TURNS: tuple[str, ...] = ("", "last", "yn", "all")  # twins.TURNS, or "" for none
+# Fields added after worlds were written, with the value their absence from an older stats.json means
+# (a field whose default changed when it was added, like p_refer_selector, is not listed: it is stale).
+ABSENT_FIELDS: dict[str, object] = {"twin_turns": ""}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,8 +57,14 @@ class WorldConfig:
     p_heldout_target: float = 0.2  # val/test: fraction of targets drawn from the held-out combos
     heldout_in_unlabeled: bool = True  # the self-evolution pool may show held-out combos
     max_turns: int = 5
+    # twins.arrayrecord, written with train: counterfactual twins of the train dialogues at these turns
+    # (data_pipelines/tabletop/twins.py: the 'last' yes / no turn, every 'yn' turn, 'all' turns; '' none,
+    # the default: R0 did not gain from them in two seeds, BENCHMARKS.md, twenty-sixth session)
+    twin_turns: str = ""
 
     def __post_init__(self):
+        if self.twin_turns not in TWIN_TURNS:
+            raise ValueError(f"twin_turns {self.twin_turns!r}: expected one of {TWIN_TURNS}")
         shares = (self.p_refer_selector, self.p_refer_gesture)
         if min(shares) < 0 or sum(shares) > 1:
             raise ValueError(f"p_refer_selector {self.p_refer_selector} and p_refer_gesture {self.p_refer_gesture} "

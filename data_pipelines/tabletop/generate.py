@@ -18,11 +18,20 @@ import numpy as np
 
 from data_pipelines.tabletop import annotator, language, vocab
 from data_pipelines.tabletop.annotator import Turn
-from data_pipelines.tabletop.config import HRI_SUBSETS, LABELED_SPLITS, SPLIT_IDS, SPLITS, TRAINING_SPLITS, WorldConfig
+from data_pipelines.tabletop.config import (
+    ABSENT_FIELDS,
+    HRI_SUBSETS,
+    LABELED_SPLITS,
+    SPLIT_IDS,
+    SPLITS,
+    TRAINING_SPLITS,
+    WorldConfig,
+)
 from data_pipelines.tabletop.scene import ObjectSpec, Scene, layout, render
 from data_pipelines.tabletop.semantics import Description, answer_kind, match
 
 SOURCE = "tabletop"
+TWINS_FILE = "twins.arrayrecord"  # derived from train (WorldConfig.twin_turns)
 META_VERSION = 1
 _MAX_ATTEMPTS = 300
 
@@ -302,8 +311,11 @@ class WorldMismatchError(ValueError):
 
 
 def _config_json(cfg) -> dict:
-    """A WorldConfig (or its stats.json form) as JSON values, so tuples and lists compare equal."""
-    return json.loads(json.dumps(dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else cfg))
+    """A WorldConfig (or its stats.json form) as JSON values, so tuples and lists compare equal; a
+    stats.json from before a field of ABSENT_FIELDS existed gets the value its absence means."""
+    if dataclasses.is_dataclass(cfg):
+        return json.loads(json.dumps(dataclasses.asdict(cfg)))
+    return json.loads(json.dumps({**ABSENT_FIELDS, **cfg})) if cfg else {}
 
 
 def _read_stats(out_dir: str) -> dict | None:
@@ -333,6 +345,7 @@ def stale_splits(out_dir: str | os.PathLike, cfg: WorldConfig) -> list[str]:
         return list(SPLITS)
     return [split for split in SPLITS
             if not os.path.exists(os.path.join(out_dir, f"{split}.arrayrecord"))
+            or (split == "train" and cfg.twin_turns and not os.path.exists(os.path.join(out_dir, TWINS_FILE)))
             or old.get("splits", {}).get(split, {}).get("count") != cfg.n(split)
             or any(owner[k] == split for k in changed)]
 
@@ -399,6 +412,8 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
             assert n == len(jobs)
             split_words[split] = sorted(seen)
             stats["splits"][split] = {**st.to_json(), "seconds": round(time.time() - t0, 2)}
+            if split == "train":
+                stats["splits"][split]["twins"] = _write_twins(out_dir, cfg)
     finally:
         if pool:
             pool.close()
@@ -432,6 +447,23 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
         json.dump(stats, f, indent=1)
     os.replace(stats_path + ".tmp", stats_path)
     return stats
+
+
+def _write_twins(out_dir: str, cfg: WorldConfig) -> dict:
+    """`twins.arrayrecord` from the train split just written (twins.py), or none (and an older one
+    removed) when cfg.twin_turns is ''; returns its counts for stats.json."""
+    from data_pipelines.records import read_records, write_records
+    from data_pipelines.tabletop import twins
+
+    path = os.path.join(out_dir, TWINS_FILE)
+    if not cfg.twin_turns:
+        if os.path.exists(path):
+            os.remove(path)
+        return {"count": 0}
+    counts: dict = {}
+    made = twins.twins(read_records(os.path.join(out_dir, "train.arrayrecord")), which=cfg.twin_turns,
+                       seed=cfg.seed, max_turns=cfg.max_turns, counts=counts)
+    return {"count": write_records(path, made), **counts}
 
 
 class _Raw:

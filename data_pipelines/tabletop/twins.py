@@ -129,7 +129,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     src = os.path.join(a.data, f"{a.split}.arrayrecord")
     if not os.path.exists(src):
-        raise SystemExit(f"{src}: no such file (generate the world first: python -m data_pipelines.tabletop --out {a.data})")
+        raise SystemExit(f"{src}: no such file (generate the world first: "
+                         f"python -m data_pipelines.tabletop --out {a.data})")
     out = a.out or os.path.join(a.data, "twins.arrayrecord")
     reader = RecordReader(src)
     try:
