@@ -5,17 +5,18 @@
 Every dialogue record of the world has one scene and one target, so nothing in it shows the Guesser
 what a "no" changes: most yes / no questions name the object they ask about, and "the named object"
 is the target after a "yes" (and of most open answers) but not after a "no". A twin keeps a record's
-image, request, earlier turns and its last yes / no question word for word, gives that question the
-other answer, and makes the target an object that answer fits (one of the objects the earlier turns
-left). Where the new answer leaves several objects, the scripted annotator continues the dialogue
-for the new target as it would have (new topics only). The pair then differs in the answer and what
+image, request, earlier turns and one question word for word (by default its last yes / no question;
+`--turns`: TURNS), gives that question another answer (the other polarity, or another value), and
+makes the target an object that answer fits (one of the objects the earlier turns left). Where the
+new answer leaves several objects, the scripted annotator continues the dialogue for the new target
+as it would have (new topics only). The pair then differs in the answer and what
 follows, and the box that goes with it. A twin's earlier answers stay true for its target, since it
 is one of the objects they left.
 
 Records are read and written through `data_pipelines.records`, so any record with the tabletop meta
 (the world's splits, self-play output that carries it) can be twinned. Deterministic per (seed,
-record index); records without a yes / no turn, or whose question no other candidate answers the
-other way, have no twin.
+record index); records without such a turn, or whose question no other candidate answers
+otherwise, have no twin.
 """
 
 from __future__ import annotations
