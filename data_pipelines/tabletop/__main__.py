@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from data_pipelines.tabletop.config import SPLITS, WorldConfig
+from data_pipelines.tabletop.config import SPLITS, TWIN_TURNS, WorldConfig
 from data_pipelines.tabletop.generate import WorldMismatchError, stale_splits, write_dataset
 
 
@@ -27,9 +27,9 @@ def main(argv=None) -> dict:
     p.add_argument("--image-size", type=int)
     p.add_argument("--refer-selector", type=float, help="share of refer requests that are ordinal / relational")
     p.add_argument("--refer-gesture", type=float, help="share of refer requests that point (a gesture)")
-    p.add_argument("--twin-turns", choices=("none", "last", "yn", "all"),
+    p.add_argument("--twin-turns", choices=("none", *TWIN_TURNS),
                    help="with train: which turns of its dialogues get a counterfactual twin in twins.arrayrecord "
-                        "(WorldConfig.twin_turns, default last)")
+                        "(WorldConfig.twin_turns, default none)")
     p.add_argument("--splits", default=",".join(SPLITS), help="comma-separated subset of " + ",".join(SPLITS))
     p.add_argument("--update", action="store_true",
                    help="write only those of --splits that are missing from --out or were generated under other "

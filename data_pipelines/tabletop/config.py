@@ -16,7 +16,10 @@ SPLIT_IDS: dict[str, int] = {name: i for i, name in enumerate(SPLITS)}
 # under new values keeps the world consistent.
 SPLIT_ONLY_KNOBS: dict[str, tuple[str, ...]] = {"refer": ("p_refer_selector", "p_refer_gesture"),
                                                  "train": ("twin_turns",)}
-TWIN_TURNS: tuple[str, ...] = ("", "last", "yn", "all")  # twins.TURNS, or "" for none
+# which turns of a dialogue get a counterfactual twin (twins.py): the last yes / no one, every yes / no
+# one, every one; WorldConfig.twin_turns may also be "" (no twins)
+TWIN_TURNS: tuple[str, ...] = ("last", "yn", "all")
+TWINS_FILE = "twins.arrayrecord"  # a world's twins of its train split
 # Fields added after worlds were written, with the value their absence from an older stats.json means
 # (a field whose default changed when it was added, like p_refer_selector, is not listed: it is stale).
 ABSENT_FIELDS: dict[str, object] = {"twin_turns": ""}
@@ -63,8 +66,8 @@ class WorldConfig:
     twin_turns: str = ""
 
     def __post_init__(self):
-        if self.twin_turns not in TWIN_TURNS:
-            raise ValueError(f"twin_turns {self.twin_turns!r}: expected one of {TWIN_TURNS}")
+        if self.twin_turns not in ("", *TWIN_TURNS):
+            raise ValueError(f"twin_turns {self.twin_turns!r}: expected '' or one of {TWIN_TURNS}")
         shares = (self.p_refer_selector, self.p_refer_gesture)
         if min(shares) < 0 or sum(shares) > 1:
             raise ValueError(f"p_refer_selector {self.p_refer_selector} and p_refer_gesture {self.p_refer_gesture} "

@@ -25,13 +25,13 @@ from data_pipelines.tabletop.config import (
     SPLIT_IDS,
     SPLITS,
     TRAINING_SPLITS,
+    TWINS_FILE,
     WorldConfig,
 )
 from data_pipelines.tabletop.scene import ObjectSpec, Scene, layout, render
 from data_pipelines.tabletop.semantics import Description, answer_kind, match
 
 SOURCE = "tabletop"
-TWINS_FILE = "twins.arrayrecord"  # derived from train (WorldConfig.twin_turns)
 META_VERSION = 1
 _MAX_ATTEMPTS = 300
 
@@ -452,7 +452,6 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
 def _write_twins(out_dir: str, cfg: WorldConfig) -> dict:
     """`twins.arrayrecord` from the train split just written (twins.py), or none (and an older one
     removed) when cfg.twin_turns is ''; returns its counts for stats.json."""
-    from data_pipelines.records import read_records, write_records
     from data_pipelines.tabletop import twins
 
     path = os.path.join(out_dir, TWINS_FILE)
@@ -460,10 +459,8 @@ def _write_twins(out_dir: str, cfg: WorldConfig) -> dict:
         if os.path.exists(path):
             os.remove(path)
         return {"count": 0}
-    counts: dict = {}
-    made = twins.twins(read_records(os.path.join(out_dir, "train.arrayrecord")), which=cfg.twin_turns,
-                       seed=cfg.seed, max_turns=cfg.max_turns, counts=counts)
-    return {"count": write_records(path, made), **counts}
+    return twins.write_twins(os.path.join(out_dir, "train.arrayrecord"), path, which=cfg.twin_turns,
+                             seed=cfg.seed, max_turns=cfg.max_turns)
 
 
 class _Raw:

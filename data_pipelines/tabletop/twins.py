@@ -32,13 +32,12 @@ import numpy as np
 from data_pipelines.records import Record, RecordReader, write_records
 from data_pipelines.tabletop import annotator, language, vocab
 from data_pipelines.tabletop.annotator import Turn
+from data_pipelines.tabletop.config import TWIN_TURNS as TURNS
+from data_pipelines.tabletop.config import TWINS_FILE
 from data_pipelines.tabletop.scene import Scene
 from data_pipelines.tabletop.semantics import Answer, Question, answer_kind, answer_question, update
 
 _TWIN_STREAM = 7  # rng stream id, apart from the world's split ids
-
-
-TURNS = ("last", "yn", "all")  # which turns get a twin: the last yes / no one, every yes / no one, every one
 
 
 def _key(q: Question, a) -> tuple:
@@ -105,8 +104,8 @@ def twins(records: Iterator[Record], *, which: str = "last", seed: int = 0, max_
         counts["records"] = counts.get("records", 0) + 1
         index = int(r.meta.get("index", n))
         made, rng = 0, np.random.default_rng([seed, _TWIN_STREAM, index])  # one stream per record
-        for k in twin_turns(r.meta, which) if r.meta.get("world") == "tabletop" else ():
-            t = twin(r, rng, turn=k, max_turns=max_turns)
+        for k in twin_turns(r.meta, which):
+            t = twin(r, rng, turn=k, max_turns=max_turns)  # None for a record of another world
             if t is None:
                 continue
             made += 1
@@ -115,6 +114,24 @@ def twins(records: Iterator[Record], *, which: str = "last", seed: int = 0, max_
             yield t
         if not made:
             counts["without_twin"] = counts.get("without_twin", 0) + 1
+
+
+def write_twins(src: str, out: str, *, which: str = "last", seed: int = 0, max_turns: int = 5,
+                progress: bool = False) -> dict:
+    """Writes the twins of the records in `src` to `out` (atomically); returns {count, and the counts
+    of `twins`}."""
+    reader = RecordReader(src)
+    try:
+        it = (reader[i] for i in range(len(reader)))
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, total=len(reader), desc=f"twins of {os.path.basename(src)}", unit="rec")
+        counts: dict = {}
+        n = write_records(out, twins(it, which=which, seed=seed, max_turns=max_turns, counts=counts))
+    finally:
+        reader.close()
+    return {"count": n, **counts}
 
 
 def main(argv=None) -> int:
@@ -132,19 +149,9 @@ def main(argv=None) -> int:
     if not os.path.exists(src):
         raise SystemExit(f"{src}: no such file (generate the world first: "
                          f"python -m data_pipelines.tabletop --out {a.data})")
-    out = a.out or os.path.join(a.data, "twins.arrayrecord")
-    reader = RecordReader(src)
-    try:
-        it = (reader[i] for i in range(len(reader)))
-        if not a.no_progress:
-            from tqdm import tqdm
-
-            it = tqdm(it, total=len(reader), desc=f"twins of {a.split}", unit="rec")
-        counts: dict = {}
-        n = write_records(out, twins(it, which=a.turns, seed=a.seed, max_turns=a.max_turns, counts=counts))
-    finally:
-        reader.close()
-    print(f"{out}: {n} twins of {counts.get('records', 0)} records ({counts})")
+    out = a.out or os.path.join(a.data, TWINS_FILE)
+    counts = write_twins(src, out, which=a.turns, seed=a.seed, max_turns=a.max_turns, progress=not a.no_progress)
+    print(f"{out}: {counts['count']} twins of {counts.get('records', 0)} records ({counts})")
     return 0
 
 
