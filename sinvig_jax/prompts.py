@@ -151,6 +151,13 @@ def encode_prompt(tok: tk.Tokenizer, prompt: Prompt, max_len: int) -> np.ndarray
     return np.asarray(head + body + tail, np.int32)
 
 
+def speaker_markers(tok: tk.Tokenizer) -> tuple[tuple[int, ...], ...]:
+    """The token ids of "human:" and "agent:" as `encode_prompt` writes them at the start of every
+    utterance (each utterance is encoded on its own, so its marker always tokenizes the same way):
+    what `model.turn_markers` holds for `model.turn_embed`."""
+    return tuple(tuple(tok.encode(f"{sp}:")) for sp in (HUMAN, AGENT))
+
+
 def detection_target(labels: Sequence[str], bins: np.ndarray) -> list[tuple[str, tuple[int, ...]]]:
     """DETECTION target: (label, 4 bins) per object, ordered left to right (x0, then y0)."""
     bins = np.asarray(bins, np.int64).reshape(-1, 4)

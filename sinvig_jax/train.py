@@ -33,7 +33,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from sinvig_jax import checkpoint as ckpt_lib
-from sinvig_jax import config_lib, optim, setup_cli_logging
+from sinvig_jax import config_lib, optim, prompts, setup_cli_logging
 from sinvig_jax.input_pipeline import REGION_KEYS, RELATION_KEYS, TASKS  # task_id in batches indexes TASKS
 from sinvig_jax.metric_writers import MetricWriter
 from sinvig_jax.models import build_model
@@ -578,6 +578,20 @@ def budget_total_steps(step: int, elapsed_s: float, budget_s: float, step_s: flo
     return lo
 
 
+def resolve_turn_markers(config: ml_collections.ConfigDict, tokenizer: Any) -> None:
+    """With model.turn_embed, fills model.turn_markers from the tokenizer (saved with the checkpoint's
+    config, so agents and evaluation rebuild the same model), or checks the ones given against it."""
+    if not config.model.get("turn_embed", 0):
+        return
+    ids = [list(m) for m in prompts.speaker_markers(tokenizer)]
+    given = [list(m) for m in config.model.get("turn_markers", ())]
+    if not given:
+        config.model.turn_markers = tuple(tuple(m) for m in ids)
+    elif given != ids:
+        raise ValueError(f"model.turn_markers {given} are not this tokenizer's speaker markers {ids} "
+                         f"({config.tokenizer.path})")
+
+
 def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | None = None) -> dict[str, Any]:
     """Trains (or resumes) in `workdir`; returns the final metrics. `stop_after` ends early at that step
     (tests use it to simulate an interrupted run). Called from a script, keep the call under
@@ -606,6 +620,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     tokenizer = Tokenizer.load(config.tokenizer.path)
     if tokenizer.vocab_size > config.model.vocab_size:
         raise ValueError(f"tokenizer has {tokenizer.vocab_size} ids but model.vocab_size is {config.model.vocab_size}")
+    resolve_turn_markers(config, tokenizer)
     train_iter = input_pipeline.make_train_iterator(config, tokenizer)
 
     # -- model, optimiser, shardings -----------------------------------------------------------------

@@ -482,3 +482,51 @@ def test_image_stage_and_attribute_heads(batch):
     bad = build_model(tiny_config(**heads, attribute_heads="middle"))
     with pytest.raises(ValueError, match=r"model.attribute_heads must be one of \('final', 'image'\), got 'middle'"):
         jax.eval_shape(lambda r: init_variables(bad, r), jax.random.key(0))
+
+
+def test_turn_embeddings_mark_each_utterance_by_recency_and_speaker(tokenizer):
+    """model.turn_embed: every context token gets its utterance's recency (1 = the newest, capped) and
+    speaker (1 human, 2 agent), found from the markers `encode_prompt` puts before each utterance; the
+    header gets 0. The model then has the two tables and uses them; without markers it says what is
+    missing, and train fills them from the tokenizer or refuses another tokenizer's."""
+    import ml_collections
+
+    from sinvig_jax import prompts
+    from sinvig_jax.models.encdec import utterance_ids
+    from sinvig_jax.train import resolve_turn_markers
+
+    turns = [("is it the one on the left?", "no"), ("what colour?", "red")]
+    prompt = prompts.build_prompt("guesser", request="pass me the cup", turns=turns)
+    ids = prompts.encode_prompt(tokenizer, prompt, 128)  # room for every turn
+    markers = prompts.speaker_markers(tokenizer)
+    recency, speaker = (np.asarray(a)[0] for a in utterance_ids(jnp.asarray(ids)[None], markers, 8))
+    pieces = [tokenizer.encode(f"{sp}: {u}") for sp, u in prompt.utterances]
+    start = len(ids) - 1 - len(tokenizer.encode('"')) - sum(map(len, pieces))  # the body ends with '"', EOS
+    assert not recency[:start].any() and not speaker[:start].any()
+    want_r = np.concatenate([np.full(len(p), len(pieces) - i) for i, p in enumerate(pieces)])
+    want_s = np.concatenate([np.full(len(p), 1 if sp == prompts.HUMAN else 2)
+                             for p, (sp, _) in zip(pieces, prompt.utterances, strict=True)])
+    body = slice(start, start + len(want_r))
+    np.testing.assert_array_equal(recency[body], want_r)
+    np.testing.assert_array_equal(speaker[body], want_s)
+    assert (recency[body.stop:] == 1).all() and (speaker[body.stop:] == 1).all()  # closing quote, EOS
+    capped, _ = utterance_ids(jnp.asarray(ids)[None], markers, 2)
+    assert int(np.asarray(capped)[0, start]) == 2  # the request is 5th newest, capped at 2
+
+    cfg = tiny_config(turn_embed=4, turn_markers=markers, vocab_size=tokenizer.vocab_size, max_enc_text_len=128)
+    model = build_model(cfg)
+    params = jax.jit(lambda r: init_variables(model, r))(jax.random.key(0))["params"]
+    assert params["encoder"]["utterance_pos"].shape == (5, 32) and params["encoder"]["speaker_embed"].shape == (3, 32)
+    images = jnp.zeros((1, IMG, IMG, 3))
+    run = jax.jit(lambda p: model.apply({"params": p}, images, jnp.asarray(ids)[None], jnp.ones((1, 4), jnp.int32)))
+    moved = dict(params, encoder=dict(params["encoder"], speaker_embed=jax.random.normal(jax.random.key(1), (3, 32))))
+    assert max_diff(run(params), run(moved)) > 1e-4
+    with pytest.raises(ValueError, match="model.turn_embed needs model.turn_markers"):
+        init_variables(build_model(tiny_config(turn_embed=4)), jax.random.key(0))
+
+    config = ml_collections.ConfigDict({"model": tiny_config(turn_embed=4), "tokenizer": {"path": "tok.model"}})
+    resolve_turn_markers(config, tokenizer)
+    assert [list(m) for m in config.model.turn_markers] == [list(m) for m in markers]
+    config.model.turn_markers = ((7, 8), (9, 8))
+    with pytest.raises(ValueError, match=r"model.turn_markers \[\[7, 8\], \[9, 8\]\] are not this tokenizer's"):
+        resolve_turn_markers(config, tokenizer)

@@ -5,6 +5,7 @@ Parameter tree (`variables['params']`):
   token_embed/embedding [V, D]    shared by encoder input, decoder input and output projection
   encoder/image_proj, image_row_pos [G, D], image_col_pos [G, D], text_pos [Le, D],
           type_embed [2, D], image_ln, text_ln      (embeddings)
+          with config.turn_embed also utterance_pos [turn_embed + 1, D], speaker_embed [S + 1, D]
   encoder/layer_{i}/...  or  encoder/layers/... with a leading [L] axis when config.scan
       with config.rel_pos_bias also text_rel_pos [511, H], image_rel_pos [(2G-1)^2, H]
   encoder/final_ln
@@ -128,6 +129,11 @@ class Encoder(nn.Module):
         stage = layer_norm("image_stage_ln", dtype, param_dtype)(img) if with_image_stage else None
         txt = self.shared_embed(tokens) + (text_pos[: tokens.shape[1]] + type_embed[0]).astype(
             dtype)
+        if c.get("turn_embed", 0):
+            recency, speaker = utterance_ids(tokens, c.turn_markers, c.turn_embed)
+            utt = param("utterance_pos", (c.turn_embed + 1, d))  # row 0: outside every utterance
+            spk = param("speaker_embed", (len(c.turn_markers) + 1, d))
+            txt = txt + (utt[recency] + spk[speaker]).astype(dtype)
         txt = layer_norm("text_ln", dtype, param_dtype)(txt)
 
         x = jnp.concatenate([img, txt], axis=1)
@@ -140,6 +146,35 @@ class Encoder(nn.Module):
         x = run(x, mask[:, None, None, :], rel_index)
         out = layer_norm("final_ln", dtype, param_dtype)(x)
         return (out, mask, stage) if with_image_stage else (out, mask)
+
+
+def utterance_ids(tokens: jnp.ndarray, markers: Any, max_recency: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Per encoder token, int32 [B, L] each: (recency, speaker) of the utterance it belongs to.
+
+    An utterance starts at a speaker marker, `markers[s]` being the token ids of speaker s's (the
+    prompt's "human:" and "agent:", `prompts.speaker_markers`). recency is 1 for the newest
+    utterance, 2 for the one before, ..., capped at `max_recency`; speaker is s + 1. Tokens before
+    the first marker (the instruction header) get 0 for both; the closing tokens after the newest
+    utterance (its quote, an Oracle's region) count as part of it. Computed from the ids alone, so
+    every caller of `encode` gets them without another input.
+    """
+    if not markers:
+        raise ValueError("model.turn_embed needs model.turn_markers, the token ids of the speaker markers "
+                         "(train fills them from the tokenizer: prompts.speaker_markers)")
+    b, n = tokens.shape
+    speaker_at = jnp.zeros((b, n), jnp.int32)  # s + 1 where speaker s's marker starts, else 0
+    for s, ids in enumerate(markers):
+        hit = jnp.ones((b, n), bool)
+        for j, i in enumerate(ids):
+            shifted = jnp.pad(tokens[:, j:], ((0, 0), (0, j)), constant_values=-1)
+            hit &= shifted == int(i)
+        speaker_at = jnp.where(hit, s + 1, speaker_at)
+    start = speaker_at > 0
+    count = jnp.cumsum(start, axis=1)  # utterances begun so far
+    recency = jnp.where(count > 0, jnp.minimum(count[:, -1:] - count + 1, max_recency), 0)
+    last = jax.lax.cummax(jnp.where(start, jnp.arange(n)[None], -1), axis=1)
+    speaker = jnp.where(last >= 0, jnp.take_along_axis(speaker_at, jnp.maximum(last, 0), axis=1), 0)
+    return recency.astype(jnp.int32), speaker
 
 
 def bin_position_inits(embedding: jnp.ndarray, grid: int) -> tuple[Callable, Callable]:

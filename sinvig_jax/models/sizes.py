@@ -76,6 +76,11 @@ def _base() -> ml_collections.ConfigDict:
     # tokens: 'final' (the encoder's output, with the pointer and candidate heads) or 'image' (the
     # image stage's output, after image_layers, before the joint layers)
     c.attribute_heads = "final"
+    # >0: each context token also gets an embedding of its utterance's recency (1 = the newest, capped
+    # at this) and of its speaker (human / agent), found from the speaker markers that open every
+    # utterance (prompts.speaker_markers): a segment embedding, so an answer can find its question
+    c.turn_embed = 0
+    c.turn_markers = ()  # with turn_embed: the markers' token ids; train fills them from the tokenizer
     c.coord_channels = False  # CoordConv x/y input planes for the ResNet (models/resnet.py)
     c.rel_pos_bias = False  # OFA's per-layer relative-position bias tables (models/layers.py)
     c.qk_norm = False  # RMSNorm on each head's queries and keys (models/layers.py)
