@@ -386,3 +386,31 @@ def test_twins_answer_a_turn_the_other_way_and_follow_it(train, tmp_path):
     assert [o.to_bytes() for o in out] == [t.to_bytes() for t in last]
     with pytest.raises(SystemExit, match="no such file"):
         twins.main(["--data", str(tmp_path / "missing"), "--no-progress"])
+
+
+def test_contrast_pairs_differ_in_the_flipped_answer_alone(train):
+    """benchmarks/contrast_pairs.py: each dialogue with a last-yes / no-turn twin, beside it in order; a
+    "minimal" pair's prompts are word for word the same but for that turn's answer, which flips
+    polarity, and their targets differ; a "continued" pair's twin goes on past it."""
+    from benchmarks.contrast_pairs import contrast_pairs, pair_scores, table
+    from data_pipelines.tabletop.semantics import answer_kind
+    from sinvig_jax.evaluators.common import EvalData
+
+    orig, twin, groups = contrast_pairs(EvalData([ex.to_record() for ex in train], split="train"))
+    assert len(orig) == len(twin) == len(groups) > 10 and {"minimal: yes", "minimal: no"} <= set(groups)
+    for r, t, g in zip(orig.records, twin.records, groups, strict=True):
+        k = t.meta["twin_turn"]
+        assert t.meta["twin_of"] == r.image_id and t.target != r.target
+        assert g.endswith(answer_kind(r.meta["dialogue"][k]))
+        assert {answer_kind(r.meta["dialogue"][k]), answer_kind(t.meta["dialogue"][k])} == {"yes", "no"}
+        if g.startswith("minimal"):
+            assert len(r.turns) == len(t.turns) == k + 1 and r.turns[:k] == t.turns[:k]
+            assert r.turns[k][0] == t.turns[k][0] and r.turns[k][1] != t.turns[k][1] and r.request == t.request
+        else:
+            assert len(t.turns) > k + 1 or len(r.turns) > k + 1
+    # a Guesser that boxes the original's target in both gets every original and no twin right
+    boxes = orig.target_boxes()
+    scores = pair_scores(orig, twin, boxes, boxes)
+    assert scores["original"].all() and not scores["twin"].any() and scores["twin_on_orig"].all()
+    rows = table(groups, scores)
+    assert rows["all"]["n"] == len(groups) and rows["all"]["both"] == 0.0 and rows["minimal"]["same_box"] == 1.0
