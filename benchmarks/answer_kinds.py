@@ -21,9 +21,7 @@ Prints a markdown table; --out writes the numbers as JSON.
 
 from __future__ import annotations
 
-import argparse
 import collections
-import json
 import os
 import sys
 
@@ -31,6 +29,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
+from benchmarks.group_tables import arguments, report  # noqa: E402
 from data_pipelines.tabletop.semantics import answer_kind  # noqa: E402
 from sinvig_jax import metrics  # noqa: E402
 from sinvig_jax.evaluators.common import EvalData, load_role  # noqa: E402
@@ -71,13 +70,7 @@ def table(rows: list[tuple[str, bool, str, str]]) -> dict[str, dict[str, float]]
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoints", nargs="+")
-    p.add_argument("--data", default=None, help="dataset dir (default: each checkpoint config's data.dir)")
-    p.add_argument("--splits", default="val,test")
-    p.add_argument("--max_records", type=int, default=None, help="the first N dialogues of each split")
-    p.add_argument("--batch_size", type=int, default=64)
-    p.add_argument("--out", default=None)
+    p = arguments(__doc__)
     a = p.parse_args(argv)
     res = {}
     for ckpt in a.checkpoints:
@@ -90,18 +83,9 @@ def main(argv=None) -> int:
         res[ckpt] = {"step": role.step, "groups": table(rows)}
     keys = ["all", *(f"all, {s}" for s in a.splits.split(","))]
     keys += [k for kind in KINDS for k in (kind, f"{kind}, training styles", f"{kind}, formal")]
-    print(f"Guesser boxes on {a.splits} together, by the last answer: on the target / on an object it ruled out\n")
-    print("| last answer | " + " | ".join(f"{c} (step {r['step']})" for c, r in res.items()) + " |")
-    print("|---" * (len(res) + 1) + "|")
-    for k in keys:
-        cells = []
-        for r in res.values():
-            g = r["groups"].get(k)
-            cells.append("-" if g is None else f"{100 * g['target']:.1f} / {100 * g['ruled_out']:.1f} ({g['n']})")
-        print(f"| {k} | " + " | ".join(cells) + " |")
-    if a.out:
-        with open(a.out, "w") as f:
-            json.dump(res, f, indent=1)
+    report(res, keys, title=f"Guesser boxes on {a.splits} together, by the last answer: on the target / on an "
+           "object it ruled out", first="last answer",
+           cell=lambda g: f"{100 * g['target']:.1f} / {100 * g['ruled_out']:.1f} ({g['n']})", out=a.out)
     return 0
 
 

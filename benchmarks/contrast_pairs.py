@@ -25,9 +25,7 @@ writes the numbers as JSON.
 
 from __future__ import annotations
 
-import argparse
 import collections
-import json
 import os
 import sys
 
@@ -35,6 +33,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
+from benchmarks.group_tables import arguments, report  # noqa: E402
 from data_pipelines.tabletop import twins as twins_lib  # noqa: E402
 from data_pipelines.tabletop.semantics import answer_kind  # noqa: E402
 from sinvig_jax import metrics  # noqa: E402
@@ -82,14 +81,8 @@ def table(groups: list[str], scores: dict[str, np.ndarray]) -> dict[str, dict[st
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoints", nargs="+")
-    p.add_argument("--data", default=None, help="dataset dir (default: each checkpoint config's data.dir)")
-    p.add_argument("--splits", default="val,test")
-    p.add_argument("--max_records", type=int, default=None, help="the first N dialogues of each split")
+    p = arguments(__doc__)
     p.add_argument("--seed", type=int, default=0, help="the twins' seed")
-    p.add_argument("--batch_size", type=int, default=64)
-    p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     res = {}
     for ckpt in a.checkpoints:
@@ -103,18 +96,9 @@ def main(argv=None) -> int:
                 scores[c].append(v)
         res[ckpt] = {"step": role.step, "groups": table(groups, {c: np.concatenate(v) for c, v in scores.items()})}
     keys = ["all", "minimal", "minimal: yes", "minimal: no", "continued", "continued: yes", "continued: no"]
-    print(f"Contrast pairs on {a.splits}: " + " / ".join(COLUMNS) + " (% of pairs)\n")
-    print("| pairs (original's answer) | " + " | ".join(f"{c} (step {r['step']})" for c, r in res.items()) + " |")
-    print("|---" * (len(res) + 1) + "|")
-    for k in keys:
-        cells = []
-        for r in res.values():
-            g = r["groups"].get(k)
-            cells.append("-" if g is None else " / ".join(f"{100 * g[c]:.1f}" for c in COLUMNS) + f" ({g['n']})")
-        print(f"| {k} | " + " | ".join(cells) + " |")
-    if a.out:
-        with open(a.out, "w") as f:
-            json.dump(res, f, indent=1)
+    report(res, keys, title=f"Contrast pairs on {a.splits}: " + " / ".join(COLUMNS) + " (% of pairs)",
+           first="pairs (original's answer)",
+           cell=lambda g: " / ".join(f"{100 * g[c]:.1f}" for c in COLUMNS) + f" ({g['n']})", out=a.out)
     return 0
 
 
