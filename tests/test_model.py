@@ -530,3 +530,61 @@ def test_turn_embeddings_mark_each_utterance_by_recency_and_speaker(tokenizer):
     config.model.turn_markers = ((7, 8), (9, 8))
     with pytest.raises(ValueError, match=r"model.turn_markers \[\[7, 8\], \[9, 8\]\] are not this tokenizer's"):
         resolve_turn_markers(config, tokenizer)
+
+
+def test_reply_embedding_gives_each_question_its_answer(tokenizer):
+    """model.reply_embed: every token of an utterance gets the mean embedding of the next utterance
+    (a question its answer), zero for the newest utterance and the header; the model adds it through a
+    projection that starts at zero, so flipping an answer changes the question's encoding once the
+    projection has moved. train fills the markers for it as for turn_embed."""
+    import ml_collections
+
+    from sinvig_jax import prompts
+    from sinvig_jax.models.encdec import reply_means, utterance_index
+    from sinvig_jax.train import resolve_turn_markers
+
+    turns = [("is it red?", "no"), ("is it on the left?", "yes")]
+    prompt = prompts.build_prompt("guesser", request="pass me the cup", turns=turns)
+    ids = jnp.asarray(prompts.encode_prompt(tokenizer, prompt, 128))[None]
+    markers = prompts.speaker_markers(tokenizer)
+    embeds = jax.random.normal(jax.random.key(0), (1, ids.shape[1], 8))
+    index = np.asarray(utterance_index(ids, markers)[0])[0]
+    assert index.max() == 5 and (np.diff(index) >= 0).all()
+    reply = np.asarray(reply_means(embeds, ids, markers))[0]
+    e = np.asarray(embeds)[0]
+    for u in range(1, 5):  # utterance u carries the mean of utterance u + 1
+        want = e[index == u + 1].mean(axis=0)
+        np.testing.assert_allclose(reply[index == u], np.broadcast_to(want, reply[index == u].shape), rtol=1e-5, atol=1e-6)
+    assert not reply[index == 5].any() and not reply[index == 0].any()
+    padded = jnp.pad(ids, ((0, 0), (0, 4)))
+    np.testing.assert_allclose(np.asarray(reply_means(jnp.pad(embeds, ((0, 0), (0, 4), (0, 0))), padded, markers))[0, :ids.shape[1]],
+                               reply, rtol=1e-5, atol=1e-6)  # padding joins no utterance
+
+    flipped = prompts.build_prompt("guesser", request="pass me the cup", turns=[("is it red?", "yes"), turns[1]])
+    ids2 = jnp.asarray(prompts.encode_prompt(tokenizer, flipped, 128))[None]
+    assert ids2.shape == ids.shape
+    cfg = tiny_config(reply_embed=True, turn_markers=markers, vocab_size=tokenizer.vocab_size, max_enc_text_len=128)
+    model = build_model(cfg)
+    params = jax.jit(lambda r: init_variables(model, r))(jax.random.key(0))["params"]
+    assert params["encoder"]["reply_proj"]["kernel"].shape == (32, 32) and not params["encoder"]["reply_proj"]["kernel"].any()
+    images = jnp.zeros((1, IMG, IMG, 3))
+
+    def encode(p, t):  # -> (encoder output, what reply_proj added) at the first question's tokens
+        (out, _), state = model.apply({"params": p}, images, t, method=model.encode,
+                                      capture_intermediates=lambda mdl, _: mdl.name == "reply_proj")
+        added = state["intermediates"]["encoder"]["reply_proj"]["__call__"][0]
+        return out[:, -t.shape[1]:][0], added[0]
+
+    moved = dict(params, encoder=dict(params["encoder"], reply_proj={"kernel": jax.random.normal(jax.random.key(1), (32, 32))}))
+    q1 = index == 2  # the first question's tokens: "agent: is it red?", the same in both prompts
+    np.testing.assert_array_equal(np.asarray(ids)[0][q1], np.asarray(ids2)[0][q1])
+    (out0, add0), (out1, add1) = (jax.jit(encode)(moved, t) for t in (ids, ids2))
+    assert max_diff(add0[q1], add1[q1]) > 1e-2  # its answer ("no" / "yes") shows in the question's tokens
+    np.testing.assert_allclose(add0[index == 4], add1[index == 4], atol=1e-6)  # the second question's is unchanged
+    zero_out, zero_add = jax.jit(encode)(params, ids)
+    assert not np.asarray(zero_add).any() and max_diff(zero_out, out0) > 1e-4  # starts at zero, and is used
+    with pytest.raises(ValueError, match="model.reply_embed needs model.turn_markers"):
+        init_variables(build_model(tiny_config(reply_embed=True)), jax.random.key(0))
+    config = ml_collections.ConfigDict({"model": tiny_config(reply_embed=True), "tokenizer": {"path": "tok.model"}})
+    resolve_turn_markers(config, tokenizer)
+    assert [list(m) for m in config.model.turn_markers] == [list(m) for m in markers]

@@ -6,6 +6,7 @@ Parameter tree (`variables['params']`):
   encoder/image_proj, image_row_pos [G, D], image_col_pos [G, D], text_pos [Le, D],
           type_embed [2, D], image_ln, text_ln      (embeddings)
           with config.turn_embed also utterance_pos [turn_embed + 1, D], speaker_embed [S + 1, D]
+          with config.reply_embed also reply_proj/kernel [D, D] (zero at init)
   encoder/layer_{i}/...  or  encoder/layers/... with a leading [L] axis when config.scan
       with config.rel_pos_bias also text_rel_pos [511, H], image_rel_pos [(2G-1)^2, H]
   encoder/final_ln
@@ -127,13 +128,17 @@ class Encoder(nn.Module):
                                    deterministic=not train, image_grid=grid)
             img = run_img(img, jnp.ones((b, 1, 1, h * w), bool), img_rel)
         stage = layer_norm("image_stage_ln", dtype, param_dtype)(img) if with_image_stage else None
-        txt = self.shared_embed(tokens) + (text_pos[: tokens.shape[1]] + type_embed[0]).astype(
-            dtype)
+        embeds = self.shared_embed(tokens)
+        txt = embeds + (text_pos[: tokens.shape[1]] + type_embed[0]).astype(dtype)
         if c.get("turn_embed", 0):
             recency, speaker = utterance_ids(tokens, c.turn_markers, c.turn_embed)
             utt = param("utterance_pos", (c.turn_embed + 1, d))  # row 0: outside every utterance
             spk = param("speaker_embed", (len(c.turn_markers) + 1, d))
             txt = txt + (utt[recency] + spk[speaker]).astype(dtype)
+        if c.get("reply_embed", False):  # each utterance's tokens also carry what the next one says
+            reply = reply_means(embeds, tokens, c.turn_markers)
+            txt = txt + nn.Dense(d, use_bias=False, dtype=dtype, param_dtype=param_dtype,
+                                 kernel_init=nn.initializers.zeros, name="reply_proj")(reply)
         txt = layer_norm("text_ln", dtype, param_dtype)(txt)
 
         x = jnp.concatenate([img, txt], axis=1)
@@ -148,18 +153,19 @@ class Encoder(nn.Module):
         return (out, mask, stage) if with_image_stage else (out, mask)
 
 
-def utterance_ids(tokens: jnp.ndarray, markers: Any, max_recency: int) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Per encoder token, int32 [B, L] each: (recency, speaker) of the utterance it belongs to.
+def utterance_index(tokens: jnp.ndarray, markers: Any, what: str = "model.turn_embed") -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Per encoder token, int32 [B, L] each: (index, speaker) of the utterance it belongs to.
 
     An utterance starts at a speaker marker, `markers[s]` being the token ids of speaker s's (the
-    prompt's "human:" and "agent:", `prompts.speaker_markers`). recency is 1 for the newest
-    utterance, 2 for the one before, ..., capped at `max_recency`; speaker is s + 1. Tokens before
-    the first marker (the instruction header) get 0 for both; the closing tokens after the newest
-    utterance (its quote, an Oracle's region) count as part of it. Computed from the ids alone, so
-    every caller of `encode` gets them without another input.
+    prompt's "human:" and "agent:", `prompts.speaker_markers`). index is 1 for the oldest utterance,
+    2 for the next, ...; speaker is s + 1. Tokens before the first marker (the instruction header)
+    get 0 for both; the closing tokens after the newest utterance (its quote, an Oracle's region)
+    count as part of it. Computed from the ids alone, so every caller of `encode` gets them without
+    another input. A marker's words written inside an utterance's text would start a new one; the
+    prompts this model reads never hold one.
     """
     if not markers:
-        raise ValueError("model.turn_embed needs model.turn_markers, the token ids of the speaker markers "
+        raise ValueError(f"{what} needs model.turn_markers, the token ids of the speaker markers "
                          "(train fills them from the tokenizer: prompts.speaker_markers)")
     b, n = tokens.shape
     speaker_at = jnp.zeros((b, n), jnp.int32)  # s + 1 where speaker s's marker starts, else 0
@@ -170,11 +176,36 @@ def utterance_ids(tokens: jnp.ndarray, markers: Any, max_recency: int) -> tuple[
             hit &= shifted == int(i)
         speaker_at = jnp.where(hit, s + 1, speaker_at)
     start = speaker_at > 0
-    count = jnp.cumsum(start, axis=1)  # utterances begun so far
-    recency = jnp.where(count > 0, jnp.minimum(count[:, -1:] - count + 1, max_recency), 0)
+    index = jnp.cumsum(start, axis=1).astype(jnp.int32)  # utterances begun so far
     last = jax.lax.cummax(jnp.where(start, jnp.arange(n)[None], -1), axis=1)
     speaker = jnp.where(last >= 0, jnp.take_along_axis(speaker_at, jnp.maximum(last, 0), axis=1), 0)
+    return index, speaker
+
+
+def utterance_ids(tokens: jnp.ndarray, markers: Any, max_recency: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Per encoder token, int32 [B, L] each: (recency, speaker) of the utterance it belongs to
+    (`utterance_index`): recency is 1 for the newest utterance, 2 for the one before, ..., capped at
+    `max_recency`, and 0 for the header."""
+    index, speaker = utterance_index(tokens, markers)
+    recency = jnp.where(index > 0, jnp.minimum(index[:, -1:] - index + 1, max_recency), 0)
     return recency.astype(jnp.int32), speaker
+
+
+def reply_means(embeds: jnp.ndarray, tokens: jnp.ndarray, markers: Any) -> jnp.ndarray:
+    """[B, L, D]: at every token of utterance u, the mean embedding of utterance u + 1's tokens (its
+    reply: a question's answer, an answer's next question); zero for the newest utterance, the header
+    and padding. What `model.reply_embed` projects and adds, so that a question's own tokens say
+    whether it was answered yes or no (`utterance_index` finds the utterances)."""
+    index, _ = utterance_index(tokens, markers, "model.reply_embed")
+    n = tokens.shape[1]
+    member = (index[..., None] == jnp.arange(1, n + 1)) & (tokens != PAD_ID)[..., None]  # [B, L, U]
+    count = member.sum(axis=1)  # [B, U] tokens per utterance
+    sums = jnp.einsum("blu,bld->bud", member.astype(embeds.dtype), embeds)
+    means = sums / jnp.maximum(count, 1)[..., None].astype(embeds.dtype)  # [B, U, D], utterance u at u - 1
+    nxt = jnp.minimum(index, n - 1)  # utterance index + 1 sits at position index
+    has = (index > 0) & (index < n) & (jnp.take_along_axis(count, nxt, axis=1) > 0) & (tokens != PAD_ID)
+    reply = jnp.take_along_axis(means, nxt[..., None], axis=1)
+    return jnp.where(has[..., None], reply, 0).astype(embeds.dtype)
 
 
 def bin_position_inits(embedding: jnp.ndarray, grid: int) -> tuple[Callable, Callable]:
