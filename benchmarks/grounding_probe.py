@@ -52,7 +52,7 @@ from sinvig_jax.inference import make_grounder  # noqa: E402
 from sinvig_jax.input_pipeline import REGION_KEYS, expand_record  # noqa: E402
 from sinvig_jax.models import build_model  # noqa: E402
 from sinvig_jax.prompts import Task  # noqa: E402
-from sinvig_jax.train import cross_entropy, init_state, make_train_step  # noqa: E402
+from sinvig_jax.train import cross_entropy, init_state, make_train_step, resolve_turn_markers  # noqa: E402
 
 KEYS = ("image", "enc_tokens", "dec_inputs", "dec_targets", "task_id")
 
@@ -79,6 +79,7 @@ def main(argv=None) -> dict:
     a = p.parse_args(argv)
     cfg = config_lib.config_from_cli(a.config, overrides)
     tok = tk.Tokenizer.load(cfg.tokenizer.path)
+    resolve_turn_markers(cfg, tok)
 
     def only(*tasks):  # the config with only these tasks enabled (expand_record reads data.tasks)
         c = copy.deepcopy(cfg)

@@ -76,6 +76,13 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # against weight 1's 3119-4241; weight 10 is worse (val 51.0%, test 53.4%).
     c.model.relation_head = True
     c.train.relation_loss_weight = 3.0
+    # Each utterance's tokens also carry the mean embedding of the utterance after it (its reply), through
+    # a projection that starts at zero (twenty-eighth session, BENCHMARKS.md): a question's own tokens
+    # then say whether it was answered yes or no, so an image cell that matches the question's words
+    # reads the polarity in the same attention. Two seeds, one machine, in the budget: val 74.3 / 74.3%,
+    # test MT-VG 74.0 / 73.8% against the default's 68.0 / 69.6%; dialogues that end with a "no"
+    # 51.6 / 50.0% against 32.0%, minimal yes / no contrast pairs both right 33.9 / 32.6% against 15.9%.
+    c.model.reply_embed = True
 
     c.tokenizer.path = "data/tabletop/tokenizer.model"
     c.tokenizer.vocab_size = 1536
@@ -86,7 +93,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # WorldConfig.p_refer_selector) teach the relation head's clues in the request: three seeds, test
     # MT-VG 68.6 / 68.4 / 68.2% against 65.8 / 61.4 / 64.8% with attribute requests only, the order
     # clue 60-63% against 41-57%, val 65.7 / 64.7 / 63.3% against 68.3 / 61.3 / 63.0% (BENCHMARKS.md).
-    c.data.mixture = {"train": 1.0, "refer": 1.0, "twins": 0.0}
+    # And the counterfactual twins of the train dialogues (the world writes them with train since the
+    # twenty-eighth session, WorldConfig.twin_turns='last'): the same scene and question, the other answer,
+    # another target. Without reply embeddings they lifted the "no" dialogues but not the whole (twenty-
+    # sixth session); with them, two seeds on one machine: val 78.0 / 77.7% against 74.3 / 74.3%, test
+    # MT-VG 76.4 / 72.4% against 74.0 / 73.8%, val + test 77.0 / 74.4% against 74.1 / 74.0% (BENCHMARKS.md).
+    c.data.mixture = {"train": 1.0, "refer": 1.0, "twins": 1.0}
     c.data.source_tasks = {"refer": {"guesser": 1.0, "detection": 1.0},
                            "twins": {"guesser": 2.0, "questioner": 1.0, "oracle_answer": 1.0, "stop": 1.0}}
     c.data.val = "val"

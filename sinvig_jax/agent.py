@@ -308,7 +308,9 @@ class Agent:
     def random(cls, config, tokenizer: tk.Tokenizer, *, seed: int = 0, **options) -> Agent:
         """An agent with freshly initialised weights (benchmarks and tests)."""
         from sinvig_jax.models import build_model, init_variables
+        from sinvig_jax.train import resolve_turn_markers
 
+        resolve_turn_markers(config, tokenizer)  # a model that finds the utterances needs this tokenizer's markers
         variables = jax.jit(lambda r: init_variables(build_model(config.model), r))(jax.random.key(seed))
         options.setdefault("name", f"random{seed}")
         return cls(config, variables, tokenizer, **options)

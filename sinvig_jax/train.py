@@ -579,10 +579,12 @@ def budget_total_steps(step: int, elapsed_s: float, budget_s: float, step_s: flo
 
 
 def resolve_turn_markers(config: ml_collections.ConfigDict, tokenizer: Any) -> None:
-    """With model.turn_embed or model.reply_embed, fills model.turn_markers from the tokenizer (saved
+    """With model.turn_embed, reply_embed or question_embed, fills model.turn_markers from the tokenizer (saved
     with the checkpoint's config, so agents and evaluation rebuild the same model), or checks the ones
     given against it."""
-    if not (config.model.get("turn_embed", 0) or config.model.get("reply_embed", False)):
+    from sinvig_jax.models.encdec import needs_turn_markers
+
+    if not needs_turn_markers(config.model):
         return
     ids = [list(m) for m in prompts.speaker_markers(tokenizer)]
     given = [list(m) for m in config.model.get("turn_markers", ())]

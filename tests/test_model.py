@@ -532,7 +532,7 @@ def test_turn_embeddings_mark_each_utterance_by_recency_and_speaker(tokenizer):
         resolve_turn_markers(config, tokenizer)
 
 
-def test_reply_embedding_gives_each_question_its_answer(tokenizer):
+def test_reply_embedding_gives_each_question_its_answer(tokenizer, capsys):
     """model.reply_embed: every token of an utterance gets the mean embedding of the next utterance
     (a question its answer), zero for the newest utterance and the header; the model adds it through a
     projection that starts at zero, so flipping an answer changes the question's encoding once the
@@ -554,19 +554,29 @@ def test_reply_embedding_gives_each_question_its_answer(tokenizer):
     e = np.asarray(embeds)[0]
     for u in range(1, 5):  # utterance u carries the mean of utterance u + 1
         want = e[index == u + 1].mean(axis=0)
-        np.testing.assert_allclose(reply[index == u], np.broadcast_to(want, reply[index == u].shape), rtol=1e-5, atol=1e-6)
+        got = reply[index == u]
+        np.testing.assert_allclose(got, np.broadcast_to(want, got.shape), rtol=1e-5, atol=1e-6)
     assert not reply[index == 5].any() and not reply[index == 0].any()
+    back = np.asarray(reply_means(embeds, ids, markers, -1))[0]  # model.question_embed: what it replies to
+    for u in range(2, 6):
+        got = back[index == u]
+        want = e[index == u - 1].mean(axis=0)
+        np.testing.assert_allclose(got, np.broadcast_to(want, got.shape), rtol=1e-5, atol=1e-6)
+    assert not back[index == 1].any() and not back[index == 0].any()
     padded = jnp.pad(ids, ((0, 0), (0, 4)))
-    np.testing.assert_allclose(np.asarray(reply_means(jnp.pad(embeds, ((0, 0), (0, 4), (0, 0))), padded, markers))[0, :ids.shape[1]],
-                               reply, rtol=1e-5, atol=1e-6)  # padding joins no utterance
+    with_pad = reply_means(jnp.pad(embeds, ((0, 0), (0, 4), (0, 0))), padded, markers)
+    np.testing.assert_allclose(np.asarray(with_pad)[0, :ids.shape[1]], reply, rtol=1e-5, atol=1e-6)  # no pad in any
 
     flipped = prompts.build_prompt("guesser", request="pass me the cup", turns=[("is it red?", "yes"), turns[1]])
     ids2 = jnp.asarray(prompts.encode_prompt(tokenizer, flipped, 128))[None]
     assert ids2.shape == ids.shape
-    cfg = tiny_config(reply_embed=True, turn_markers=markers, vocab_size=tokenizer.vocab_size, max_enc_text_len=128)
+    cfg = tiny_config(reply_embed=True, question_embed=True, turn_markers=markers, vocab_size=tokenizer.vocab_size,
+                      max_enc_text_len=128)
     model = build_model(cfg)
     params = jax.jit(lambda r: init_variables(model, r))(jax.random.key(0))["params"]
-    assert params["encoder"]["reply_proj"]["kernel"].shape == (32, 32) and not params["encoder"]["reply_proj"]["kernel"].any()
+    for name in ("reply_proj", "question_proj"):
+        kernel = params["encoder"][name]["kernel"]
+        assert kernel.shape == (32, 32) and not kernel.any()
     images = jnp.zeros((1, IMG, IMG, 3))
 
     def encode(p, t):  # -> (encoder output, what reply_proj added) at the first question's tokens
@@ -575,7 +585,8 @@ def test_reply_embedding_gives_each_question_its_answer(tokenizer):
         added = state["intermediates"]["encoder"]["reply_proj"]["__call__"][0]
         return out[:, -t.shape[1]:][0], added[0]
 
-    moved = dict(params, encoder=dict(params["encoder"], reply_proj={"kernel": jax.random.normal(jax.random.key(1), (32, 32))}))
+    moved_kernel = jax.random.normal(jax.random.key(1), (32, 32))
+    moved = dict(params, encoder=dict(params["encoder"], reply_proj={"kernel": moved_kernel}))
     q1 = index == 2  # the first question's tokens: "agent: is it red?", the same in both prompts
     np.testing.assert_array_equal(np.asarray(ids)[0][q1], np.asarray(ids2)[0][q1])
     (out0, add0), (out1, add1) = (jax.jit(encode)(moved, t) for t in (ids, ids2))
@@ -588,3 +599,5 @@ def test_reply_embedding_gives_each_question_its_answer(tokenizer):
     config = ml_collections.ConfigDict({"model": tiny_config(reply_embed=True), "tokenizer": {"path": "tok.model"}})
     resolve_turn_markers(config, tokenizer)
     assert [list(m) for m in config.model.turn_markers] == [list(m) for m in markers]
+    summary.main(["--config", "configs/tabletop_tiny.py", "--no_flops"])  # the default has it; no tokenizer read
+    assert "parameters:" in capsys.readouterr().out

@@ -285,24 +285,25 @@ def test_cli_update_writes_only_stale_splits(tmp_path, capsys):
     st = stats()
     assert st["config"]["n_train"] == 12 and st["splits"]["train"]["count"] == 12 and st["corpus_lines"] > 0
     assert snapshot()["val.arrayrecord"] == before["val.arrayrecord"]
-    # twins (a knob of train alone, off by default) are written with train: a missing file makes train
-    # stale; back to none removes it; a stats.json from before the knob means none
+    # twins (a knob of train alone, its last yes / no turn by default) are written with train: a missing
+    # file makes train stale; none removes it; a stats.json from before the knob means none
     from data_pipelines.records import read_records
 
     grown = base[:4] + ["12"] + base[5:]
-    main(grown + ["--twin-turns", "last", "--update"])
-    assert "writing train (" in capsys.readouterr().out
-    twins_bytes = snapshot()["twins.arrayrecord"]
+    twins_bytes = snapshot()["twins.arrayrecord"]  # written with train just now
+    assert stats()["config"]["twin_turns"] == "last"
     assert stats()["splits"]["train"]["twins"]["count"] == len(list(read_records(tmp_path / "twins.arrayrecord")))
     (tmp_path / "twins.arrayrecord").unlink()
-    main(grown + ["--twin-turns", "last", "--update"])
-    assert "writing train (" in capsys.readouterr().out and snapshot()["twins.arrayrecord"] == twins_bytes
     main(grown + ["--update"])
+    assert "writing train (" in capsys.readouterr().out and snapshot()["twins.arrayrecord"] == twins_bytes
+    main(grown + ["--twin-turns", "none", "--update"])
     assert not (tmp_path / "twins.arrayrecord").exists() and stats()["config"]["twin_turns"] == ""
     old = stats()
     del old["config"]["twin_turns"]
     (tmp_path / "stats.json").write_text(json.dumps(old))
-    assert main(grown + ["--update"]) == {} and "up to date" in capsys.readouterr().out
+    assert main(grown + ["--twin-turns", "none", "--update"]) == {} and "up to date" in capsys.readouterr().out
+    main(grown + ["--update"])  # the default again: train and its twins rewritten, the same bytes
+    assert "writing train (" in capsys.readouterr().out and snapshot()["twins.arrayrecord"] == twins_bytes
     # writing one split without --update keeps the other splits' sizes in the stats
     main(["--out", str(tmp_path), "--small", "--splits", "val", "--val", "3", "--no-progress"])
     st = stats()

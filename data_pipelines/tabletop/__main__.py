@@ -29,7 +29,7 @@ def main(argv=None) -> dict:
     p.add_argument("--refer-gesture", type=float, help="share of refer requests that point (a gesture)")
     p.add_argument("--twin-turns", choices=("none", *TWIN_TURNS),
                    help="with train: which turns of its dialogues get a counterfactual twin in twins.arrayrecord "
-                        "(WorldConfig.twin_turns, default none)")
+                        "(WorldConfig.twin_turns, default last)")
     p.add_argument("--splits", default=",".join(SPLITS), help="comma-separated subset of " + ",".join(SPLITS))
     p.add_argument("--update", action="store_true",
                    help="write only those of --splits that are missing from --out or were generated under other "

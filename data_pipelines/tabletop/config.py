@@ -61,9 +61,11 @@ class WorldConfig:
     heldout_in_unlabeled: bool = True  # the self-evolution pool may show held-out combos
     max_turns: int = 5
     # twins.arrayrecord, written with train: counterfactual twins of the train dialogues at these turns
-    # (data_pipelines/tabletop/twins.py: the 'last' yes / no turn, every 'yn' turn, 'all' turns; '' none,
-    # the default: R0 did not gain from them in two seeds, BENCHMARKS.md, twenty-sixth session)
-    twin_turns: str = ""
+    # (data_pipelines/tabletop/twins.py: the 'last' yes / no turn, the default, every 'yn' turn, 'all'
+    # turns; '' none). R0 did not gain from them until its questions carried their answers
+    # (model.reply_embed); with that, +3 points of val + test in two seeds (BENCHMARKS.md, twenty-eighth
+    # session). A world written before this default (none) gets them from `--update`.
+    twin_turns: str = "last"
 
     def __post_init__(self):
         if self.twin_turns not in ("", *TWIN_TURNS):

@@ -6,7 +6,7 @@ Parameter tree (`variables['params']`):
   encoder/image_proj, image_row_pos [G, D], image_col_pos [G, D], text_pos [Le, D],
           type_embed [2, D], image_ln, text_ln      (embeddings)
           with config.turn_embed also utterance_pos [turn_embed + 1, D], speaker_embed [S + 1, D]
-          with config.reply_embed also reply_proj/kernel [D, D] (zero at init)
+          with config.reply_embed also reply_proj/kernel [D, D] (zero at init), question_embed question_proj
   encoder/layer_{i}/...  or  encoder/layers/... with a leading [L] axis when config.scan
       with config.rel_pos_bias also text_rel_pos [511, H], image_rel_pos [(2G-1)^2, H]
   encoder/final_ln
@@ -135,10 +135,11 @@ class Encoder(nn.Module):
             utt = param("utterance_pos", (c.turn_embed + 1, d))  # row 0: outside every utterance
             spk = param("speaker_embed", (len(c.turn_markers) + 1, d))
             txt = txt + (utt[recency] + spk[speaker]).astype(dtype)
-        if c.get("reply_embed", False):  # each utterance's tokens also carry what the next one says
-            reply = reply_means(embeds, tokens, c.turn_markers)
-            txt = txt + nn.Dense(d, use_bias=False, dtype=dtype, param_dtype=param_dtype,
-                                 kernel_init=nn.initializers.zeros, name="reply_proj")(reply)
+        for key, offset in (("reply_embed", 1), ("question_embed", -1)):
+            if c.get(key, False):  # each utterance's tokens also carry what the next (previous) one says
+                near = reply_means(embeds, tokens, c.turn_markers, offset, f"model.{key}")
+                txt = txt + nn.Dense(d, use_bias=False, dtype=dtype, param_dtype=param_dtype,
+                                     kernel_init=nn.initializers.zeros, name=key.replace("_embed", "_proj"))(near)
         txt = layer_norm("text_ln", dtype, param_dtype)(txt)
 
         x = jnp.concatenate([img, txt], axis=1)
@@ -153,7 +154,18 @@ class Encoder(nn.Module):
         return (out, mask, stage) if with_image_stage else (out, mask)
 
 
-def utterance_index(tokens: jnp.ndarray, markers: Any, what: str = "model.turn_embed") -> tuple[jnp.ndarray, jnp.ndarray]:
+def needs_turn_markers(model_config: Any) -> bool:
+    """Whether this model finds the utterances in its prompt (model.turn_embed, reply_embed, question_embed), so
+    that model.turn_markers must hold the tokenizer's speaker markers."""
+    return bool(model_config.get("turn_embed", 0) or model_config.get("reply_embed", False)
+                or model_config.get("question_embed", False))
+
+
+SHAPE_ONLY_MARKERS = ((1,), (2,))  # for parameter counts and FLOPs without a tokenizer: the ids change neither
+
+
+def utterance_index(tokens: jnp.ndarray, markers: Any, what: str = "model.turn_embed"
+                    ) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Per encoder token, int32 [B, L] each: (index, speaker) of the utterance it belongs to.
 
     An utterance starts at a speaker marker, `markers[s]` being the token ids of speaker s's (the
@@ -191,20 +203,24 @@ def utterance_ids(tokens: jnp.ndarray, markers: Any, max_recency: int) -> tuple[
     return recency.astype(jnp.int32), speaker
 
 
-def reply_means(embeds: jnp.ndarray, tokens: jnp.ndarray, markers: Any) -> jnp.ndarray:
-    """[B, L, D]: at every token of utterance u, the mean embedding of utterance u + 1's tokens (its
-    reply: a question's answer, an answer's next question); zero for the newest utterance, the header
-    and padding. What `model.reply_embed` projects and adds, so that a question's own tokens say
-    whether it was answered yes or no (`utterance_index` finds the utterances)."""
-    index, _ = utterance_index(tokens, markers, "model.reply_embed")
+def reply_means(embeds: jnp.ndarray, tokens: jnp.ndarray, markers: Any, offset: int = 1,
+                what: str = "model.reply_embed") -> jnp.ndarray:
+    """[B, L, D]: at every token of utterance u, the mean embedding of utterance u + offset's tokens:
+    with offset 1 its reply (a question's answer, an answer's next question), with -1 what it replies
+    to; zero where there is none, for the header and for padding. What `model.reply_embed` (and
+    `model.question_embed`) project and add, so that a question's own tokens say whether it was
+    answered yes or no (`utterance_index` finds the utterances)."""
+    index, _ = utterance_index(tokens, markers, what)
     n = tokens.shape[1]
     member = (index[..., None] == jnp.arange(1, n + 1)) & (tokens != PAD_ID)[..., None]  # [B, L, U]
     count = member.sum(axis=1)  # [B, U] tokens per utterance
     sums = jnp.einsum("blu,bld->bud", member.astype(embeds.dtype), embeds)
     means = sums / jnp.maximum(count, 1)[..., None].astype(embeds.dtype)  # [B, U, D], utterance u at u - 1
-    nxt = jnp.minimum(index, n - 1)  # utterance index + 1 sits at position index
-    has = (index > 0) & (index < n) & (jnp.take_along_axis(count, nxt, axis=1) > 0) & (tokens != PAD_ID)
-    reply = jnp.take_along_axis(means, nxt[..., None], axis=1)
+    other = index + offset  # the neighbour's index, at position other - 1
+    at = jnp.clip(other - 1, 0, n - 1)
+    has = ((index > 0) & (other >= 1) & (other <= n) & (jnp.take_along_axis(count, at, axis=1) > 0)
+           & (tokens != PAD_ID))
+    reply = jnp.take_along_axis(means, at[..., None], axis=1)
     return jnp.where(has[..., None], reply, 0).astype(embeds.dtype)
 
 

@@ -81,6 +81,7 @@ def _base() -> ml_collections.ConfigDict:
     # utterance (prompts.speaker_markers): a segment embedding, so an answer can find its question
     c.turn_embed = 0
     c.reply_embed = False  # each utterance's tokens also get a projection of the next one's mean embedding
+    c.question_embed = False  # ... and of the previous one's (an answer its question)
     c.turn_markers = ()  # with turn_embed: the markers' token ids; train fills them from the tokenizer
     c.coord_channels = False  # CoordConv x/y input planes for the ResNet (models/resnet.py)
     c.rel_pos_bias = False  # OFA's per-layer relative-position bias tables (models/layers.py)
