@@ -96,8 +96,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # And the counterfactual twins of the train dialogues (the world writes them with train since the
     # twenty-eighth session, WorldConfig.twin_turns='last'): the same scene and question, the other answer,
     # another target. Without reply embeddings they lifted the "no" dialogues but not the whole (twenty-
-    # sixth session); with them, two seeds on one machine: val 78.0 / 77.7% against 74.3 / 74.3%, test
-    # MT-VG 76.4 / 72.4% against 74.0 / 73.8%, val + test 77.0 / 74.4% against 74.1 / 74.0% (BENCHMARKS.md).
+    # sixth session); with them, three seeds on one machine: val 78.0 / 77.7 / 75.7% against 74.3 / 74.3%,
+    # test MT-VG 76.4 / 72.4 / 74.4% against 74.0 / 73.8%, val + test 77.0 / 74.4 / 74.9% against 74.1 /
+    # 74.0% (BENCHMARKS.md).
     c.data.mixture = {"train": 1.0, "refer": 1.0, "twins": 1.0}
     c.data.source_tasks = {"refer": {"guesser": 1.0, "detection": 1.0},
                            "twins": {"guesser": 2.0, "questioner": 1.0, "oracle_answer": 1.0, "stop": 1.0}}
