@@ -31,7 +31,7 @@ from jax.sharding import PartitionSpec as P
 from sinvig_jax import config_lib, optim, train
 from sinvig_jax.input_pipeline import REGION_WORDS, RELATION_RANKS, image_grid
 from sinvig_jax.models import build_model
-from sinvig_jax.models.encdec import SHAPE_ONLY_MARKERS, needs_turn_markers
+from sinvig_jax.models.encdec import fill_shape_only_markers
 
 
 def matmul_peak(dtype=jnp.float32, sizes=(512, 1024, 2048), reps=10) -> tuple[float, int]:
@@ -142,8 +142,7 @@ def main(argv=None) -> int:
     for name, ov in arms.items():
         config = config_lib.config_from_cli(a.config, ov)
         m = config.model
-        if needs_turn_markers(m) and not m.get("turn_markers", ()):
-            m.turn_markers = SHAPE_ONLY_MARKERS  # random token batches: the marker ids change no cost
+        fill_shape_only_markers(m)  # random token batches
         bs = a.batch or config.data.batch_size
         enc_len, dec_len = a.enc_len or m.max_enc_text_len, a.dec_len or m.max_dec_len
         if not (0 < enc_len <= m.max_enc_text_len and 0 < dec_len <= m.max_dec_len):

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sinvig_jax.models import build_model, dummy_inputs, get_model_config, init_variables
-from sinvig_jax.models.encdec import SHAPE_ONLY_MARKERS, needs_turn_markers
+from sinvig_jax.models.encdec import fill_shape_only_markers
 from sinvig_jax.models.resnet import resnet_out_channels, resnet_stride
 
 PARTS = ("vision", "embeddings", "encoder", "decoder")
@@ -146,8 +146,7 @@ def main(argv: list[str] | None = None) -> None:
         if overrides:
             parser.error(f"unknown arguments {overrides} (overrides need --config)")
         model_config = get_model_config(args.variant)
-    if needs_turn_markers(model_config) and not model_config.get("turn_markers", ()):
-        model_config.turn_markers = SHAPE_ONLY_MARKERS  # no tokenizer read here; counts and FLOPs are the same
+    fill_shape_only_markers(model_config)  # no tokenizer read here
     print(summarize(model_config, args.enc_len, args.dec_len, flops=not args.no_flops))
 
 

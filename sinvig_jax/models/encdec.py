@@ -164,6 +164,13 @@ def needs_turn_markers(model_config: Any) -> bool:
 SHAPE_ONLY_MARKERS = ((1,), (2,))  # for parameter counts and FLOPs without a tokenizer: the ids change neither
 
 
+def fill_shape_only_markers(model_config: Any) -> None:
+    """Gives a model that needs speaker markers and has none `SHAPE_ONLY_MARKERS`, where no tokenizer is
+    read (parameter counts, FLOPs, steps on random tokens): its shapes and costs do not depend on them."""
+    if needs_turn_markers(model_config) and not model_config.get("turn_markers", ()):
+        model_config.turn_markers = SHAPE_ONLY_MARKERS
+
+
 def utterance_index(tokens: jnp.ndarray, markers: Any, what: str = "model.turn_embed"
                     ) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Per encoder token, int32 [B, L] each: (index, speaker) of the utterance it belongs to.
