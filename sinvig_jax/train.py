@@ -579,9 +579,9 @@ def budget_total_steps(step: int, elapsed_s: float, budget_s: float, step_s: flo
 
 
 def resolve_turn_markers(config: ml_collections.ConfigDict, tokenizer: Any) -> None:
-    """With model.turn_embed, reply_embed or question_embed, fills model.turn_markers from the tokenizer (saved
-    with the checkpoint's config, so agents and evaluation rebuild the same model), or checks the ones
-    given against it."""
+    """With model.turn_embed, reply_embed or question_embed, fills model.turn_markers (and with
+    model.reply_words model.context_close) from the tokenizer (saved with the checkpoint's config, so
+    agents and evaluation rebuild the same model), or checks the ones given against it."""
     from sinvig_jax.models.encdec import needs_turn_markers
 
     if not needs_turn_markers(config.model):
@@ -593,6 +593,13 @@ def resolve_turn_markers(config: ml_collections.ConfigDict, tokenizer: Any) -> N
     elif given != ids:
         raise ValueError(f"model.turn_markers {given} are not this tokenizer's speaker markers {ids} "
                          f"({config.tokenizer.path})")
+    if config.model.get("reply_words", False):
+        close, given = list(prompts.context_close(tokenizer)), list(config.model.get("context_close", ()))
+        if not given:
+            config.model.context_close = tuple(close)
+        elif given != close:
+            raise ValueError(f"model.context_close {given} is not this tokenizer's closing quote {close} "
+                             f"({config.tokenizer.path})")
 
 
 def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | None = None) -> dict[str, Any]:

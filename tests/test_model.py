@@ -567,11 +567,27 @@ def test_reply_embedding_gives_each_question_its_answer(tokenizer, capsys):
     with_pad = reply_means(jnp.pad(embeds, ((0, 0), (0, 4), (0, 0))), padded, markers)
     np.testing.assert_allclose(np.asarray(with_pad)[0, :ids.shape[1]], reply, rtol=1e-5, atol=1e-6)  # no pad in any
 
+    # model.reply_words: the means over the words alone, without "human:" / "agent:", and for the newest
+    # utterance without the closing quote and EOS; so "no" carries exactly the embedding of "no"
+    close = prompts.context_close(tokenizer)
+    words = np.asarray(reply_means(embeds, ids, markers, close=close))[0]
+    flat = np.asarray(ids)[0]
+    for u, text in ((1, "is it red?"), (2, "no"), (3, "is it on the left?"), (4, "yes")):
+        want_ids = tokenizer.encode(text)
+        pos = np.flatnonzero(index == u + 1)
+        at = [p for p in pos if p - pos[0] >= len(markers[u % 2])][:len(want_ids)]
+        assert list(flat[at]) == want_ids  # the words of utterance u + 1 follow its marker
+        got = words[index == u]
+        np.testing.assert_allclose(got, np.broadcast_to(e[at].mean(axis=0), got.shape), rtol=1e-5, atol=1e-6)
+    assert not words[index == 5].any() and not words[index == 0].any()
+    with pytest.raises(ValueError, match="needs model.context_close"):
+        reply_means(embeds, ids, markers, close=())
+
     flipped = prompts.build_prompt("guesser", request="pass me the cup", turns=[("is it red?", "yes"), turns[1]])
     ids2 = jnp.asarray(prompts.encode_prompt(tokenizer, flipped, 128))[None]
     assert ids2.shape == ids.shape
     cfg = tiny_config(reply_embed=True, question_embed=True, turn_markers=markers, vocab_size=tokenizer.vocab_size,
-                      max_enc_text_len=128)
+                      max_enc_text_len=128, reply_words=True, context_close=close)
     model = build_model(cfg)
     params = jax.jit(lambda r: init_variables(model, r))(jax.random.key(0))["params"]
     for name in ("reply_proj", "question_proj"):
@@ -599,5 +615,12 @@ def test_reply_embedding_gives_each_question_its_answer(tokenizer, capsys):
     config = ml_collections.ConfigDict({"model": tiny_config(reply_embed=True), "tokenizer": {"path": "tok.model"}})
     resolve_turn_markers(config, tokenizer)
     assert [list(m) for m in config.model.turn_markers] == [list(m) for m in markers]
+    assert not config.model.get("context_close", ())
+    config.model.reply_words = True
+    resolve_turn_markers(config, tokenizer)
+    assert list(config.model.context_close) == list(close)
+    config.model.context_close = (5,)
+    with pytest.raises(ValueError, match=r"model.context_close \[5\] is not this tokenizer's closing quote"):
+        resolve_turn_markers(config, tokenizer)
     summary.main(["--config", "configs/tabletop_tiny.py", "--no_flops"])  # the default has it; no tokenizer read
     assert "parameters:" in capsys.readouterr().out

@@ -44,7 +44,7 @@ from sinvig_jax.models.layers import (
 )
 from sinvig_jax.models.resnet import ResNet, resnet_stride
 
-PAD_ID = 0  # as sinvig_jax.tokenizer.PAD_ID / BIN_OFFSET / NUM_BINS (kept local: models do not
+PAD_ID, BOS_ID, EOS_ID = 0, 1, 2  # as sinvig_jax.tokenizer's ids / BIN_OFFSET / NUM_BINS (kept local: models do not
 BIN_OFFSET, NUM_BINS = 4, 1000  # import the data stack)
 RELATION_RANKS = 4  # as sinvig_jax.input_pipeline.RELATION_RANKS
 ATTRIBUTE_HEADS = ("final", "image")  # where the prompt-independent region heads read (config.attribute_heads)
@@ -137,7 +137,8 @@ class Encoder(nn.Module):
             txt = txt + (utt[recency] + spk[speaker]).astype(dtype)
         for key, offset in (("reply_embed", 1), ("question_embed", -1)):
             if c.get(key, False):  # each utterance's tokens also carry what the next (previous) one says
-                near = reply_means(embeds, tokens, c.turn_markers, offset, f"model.{key}")
+                close = c.get("context_close", ()) if c.get("reply_words", False) else None
+                near = reply_means(embeds, tokens, c.turn_markers, offset, f"model.{key}", close)
                 txt = txt + nn.Dense(d, use_bias=False, dtype=dtype, param_dtype=param_dtype,
                                      kernel_init=nn.initializers.zeros, name=key.replace("_embed", "_proj"))(near)
         txt = layer_norm("text_ln", dtype, param_dtype)(txt)
@@ -162,6 +163,7 @@ def needs_turn_markers(model_config: Any) -> bool:
 
 
 SHAPE_ONLY_MARKERS = ((1,), (2,))  # for parameter counts and FLOPs without a tokenizer: the ids change neither
+SHAPE_ONLY_CLOSE = (3,)
 
 
 def fill_shape_only_markers(model_config: Any) -> None:
@@ -169,6 +171,26 @@ def fill_shape_only_markers(model_config: Any) -> None:
     read (parameter counts, FLOPs, steps on random tokens): its shapes and costs do not depend on them."""
     if needs_turn_markers(model_config) and not model_config.get("turn_markers", ()):
         model_config.turn_markers = SHAPE_ONLY_MARKERS
+    if model_config.get("reply_words", False) and not model_config.get("context_close", ()):
+        model_config.context_close = SHAPE_ONLY_CLOSE
+
+
+def _starts(tokens: jnp.ndarray, ids: Any) -> jnp.ndarray:
+    """bool [B, L]: where the id sequence `ids` starts."""
+    hit = jnp.ones(tokens.shape, bool)
+    for j, i in enumerate(ids):
+        shifted = jnp.pad(tokens[:, j:], ((0, 0), (0, j)), constant_values=-1)
+        hit &= shifted == int(i)
+    return hit
+
+
+def _covers(tokens: jnp.ndarray, ids: Any) -> jnp.ndarray:
+    """bool [B, L]: the tokens inside any occurrence of the id sequence `ids`."""
+    hit = _starts(tokens, ids)
+    out = hit
+    for j in range(1, len(ids)):
+        out |= jnp.pad(hit[:, :-j], ((0, 0), (j, 0)), constant_values=False)
+    return out
 
 
 def utterance_index(tokens: jnp.ndarray, markers: Any, what: str = "model.turn_embed"
@@ -189,11 +211,7 @@ def utterance_index(tokens: jnp.ndarray, markers: Any, what: str = "model.turn_e
     b, n = tokens.shape
     speaker_at = jnp.zeros((b, n), jnp.int32)  # s + 1 where speaker s's marker starts, else 0
     for s, ids in enumerate(markers):
-        hit = jnp.ones((b, n), bool)
-        for j, i in enumerate(ids):
-            shifted = jnp.pad(tokens[:, j:], ((0, 0), (0, j)), constant_values=-1)
-            hit &= shifted == int(i)
-        speaker_at = jnp.where(hit, s + 1, speaker_at)
+        speaker_at = jnp.where(_starts(tokens, ids), s + 1, speaker_at)
     start = speaker_at > 0
     index = jnp.cumsum(start, axis=1).astype(jnp.int32)  # utterances begun so far
     last = jax.lax.cummax(jnp.where(start, jnp.arange(n)[None], -1), axis=1)
@@ -211,15 +229,31 @@ def utterance_ids(tokens: jnp.ndarray, markers: Any, max_recency: int) -> tuple[
 
 
 def reply_means(embeds: jnp.ndarray, tokens: jnp.ndarray, markers: Any, offset: int = 1,
-                what: str = "model.reply_embed") -> jnp.ndarray:
+                what: str = "model.reply_embed", close: Any = None) -> jnp.ndarray:
     """[B, L, D]: at every token of utterance u, the mean embedding of utterance u + offset's tokens:
     with offset 1 its reply (a question's answer, an answer's next question), with -1 what it replies
     to; zero where there is none, for the header and for padding. What `model.reply_embed` (and
     `model.question_embed`) project and add, so that a question's own tokens say whether it was
-    answered yes or no (`utterance_index` finds the utterances)."""
+    answered yes or no (`utterance_index` finds the utterances).
+
+    With `close`, the token ids that close the dialogue context (`prompts.context_close`, what
+    `model.reply_words` reads), the means are over an utterance's words alone: without its speaker
+    marker, and for the newest utterance without the closing quote and what follows it (an Oracle's
+    region, EOS). Otherwise the marker, two of the three tokens of a bare "no", makes up most of the
+    mean, and the newest answer's mean holds two more tokens than the same answer earlier on."""
     index, _ = utterance_index(tokens, markers, what)
     n = tokens.shape[1]
-    member = (index[..., None] == jnp.arange(1, n + 1)) & (tokens != PAD_ID)[..., None]  # [B, L, U]
+    words = tokens != PAD_ID
+    if close is not None:
+        if not close:
+            raise ValueError(f"{what} with model.reply_words needs model.context_close, the token ids that "
+                             "close the dialogue context (train fills them: prompts.context_close)")
+        for ids in markers:
+            words &= ~_covers(tokens, ids)
+        last = jax.lax.cummax(jnp.where(_starts(tokens, close), jnp.arange(n)[None], -1), axis=1)[:, -1:]
+        words &= (last < 0) | (jnp.arange(n)[None] < last)  # nothing from the last closing quote on
+        words &= (tokens != EOS_ID) & (tokens != BOS_ID)
+    member = (index[..., None] == jnp.arange(1, n + 1)) & words[..., None]  # [B, L, U]
     count = member.sum(axis=1)  # [B, U] tokens per utterance
     sums = jnp.einsum("blu,bld->bud", member.astype(embeds.dtype), embeds)
     means = sums / jnp.maximum(count, 1)[..., None].astype(embeds.dtype)  # [B, U, D], utterance u at u - 1

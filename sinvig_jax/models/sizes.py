@@ -83,6 +83,10 @@ def _base() -> ml_collections.ConfigDict:
     c.reply_embed = False  # each utterance's tokens also get a projection of the next one's mean embedding
     c.question_embed = False  # ... and of the previous one's (an answer its question)
     c.turn_markers = ()  # with turn_embed: the markers' token ids; train fills them from the tokenizer
+    # with reply_embed / question_embed: the means over an utterance's words alone, without its speaker
+    # marker and the context's closing quote (whose ids train fills into context_close)
+    c.reply_words = False
+    c.context_close = ()
     c.coord_channels = False  # CoordConv x/y input planes for the ResNet (models/resnet.py)
     c.rel_pos_bias = False  # OFA's per-layer relative-position bias tables (models/layers.py)
     c.qk_norm = False  # RMSNorm on each head's queries and keys (models/layers.py)
