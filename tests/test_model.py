@@ -582,6 +582,9 @@ def test_reply_embedding_gives_each_question_its_answer(tokenizer, capsys):
     assert not words[index == 5].any() and not words[index == 0].any()
     with pytest.raises(ValueError, match="needs model.context_close"):
         reply_means(embeds, ids, markers, close=())
+    short = ids[:, :1]  # a row shorter than the markers holds no utterance
+    assert not np.asarray(utterance_index(short, markers)[0]).any()
+    assert not np.asarray(reply_means(embeds[:, :1], short, markers, close=close)).any()
 
     flipped = prompts.build_prompt("guesser", request="pass me the cup", turns=[("is it red?", "yes"), turns[1]])
     ids2 = jnp.asarray(prompts.encode_prompt(tokenizer, flipped, 128))[None]

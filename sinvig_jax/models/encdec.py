@@ -176,8 +176,10 @@ def fill_shape_only_markers(model_config: Any) -> None:
 
 
 def _starts(tokens: jnp.ndarray, ids: Any) -> jnp.ndarray:
-    """bool [B, L]: where the id sequence `ids` starts."""
+    """bool [B, L]: where the id sequence `ids` starts (nowhere in a row shorter than it)."""
     hit = jnp.ones(tokens.shape, bool)
+    if len(ids) > tokens.shape[1]:
+        return ~hit
     for j, i in enumerate(ids):
         shifted = jnp.pad(tokens[:, j:], ((0, 0), (0, j)), constant_values=-1)
         hit &= shifted == int(i)
@@ -188,7 +190,7 @@ def _covers(tokens: jnp.ndarray, ids: Any) -> jnp.ndarray:
     """bool [B, L]: the tokens inside any occurrence of the id sequence `ids`."""
     hit = _starts(tokens, ids)
     out = hit
-    for j in range(1, len(ids)):
+    for j in range(1, min(len(ids), tokens.shape[1])):
         out |= jnp.pad(hit[:, :-j], ((0, 0), (j, 0)), constant_values=False)
     return out
 
