@@ -586,20 +586,17 @@ def resolve_turn_markers(config: ml_collections.ConfigDict, tokenizer: Any) -> N
 
     if not needs_turn_markers(config.model):
         return
-    ids = [list(m) for m in prompts.speaker_markers(tokenizer)]
-    given = [list(m) for m in config.model.get("turn_markers", ())]
-    if not given:
-        config.model.turn_markers = tuple(tuple(m) for m in ids)
-    elif given != ids:
-        raise ValueError(f"model.turn_markers {given} are not this tokenizer's speaker markers {ids} "
-                         f"({config.tokenizer.path})")
-    if config.model.get("reply_words", False):
-        close, given = list(prompts.context_close(tokenizer)), list(config.model.get("context_close", ()))
+
+    def fill_or_check(key: str, ids: tuple, is_not: str) -> None:  # ids: (nested) tuples of token ids
+        given, want = (json.loads(json.dumps(x)) for x in (list(config.model.get(key, ())), ids))
         if not given:
-            config.model.context_close = tuple(close)
-        elif given != close:
-            raise ValueError(f"model.context_close {given} is not this tokenizer's closing quote {close} "
-                             f"({config.tokenizer.path})")
+            config.model[key] = ids
+        elif given != want:
+            raise ValueError(f"model.{key} {given} {is_not} {want} ({config.tokenizer.path})")
+
+    fill_or_check("turn_markers", prompts.speaker_markers(tokenizer), "are not this tokenizer's speaker markers")
+    if config.model.get("reply_words", False):
+        fill_or_check("context_close", prompts.context_close(tokenizer), "is not this tokenizer's closing quote")
 
 
 def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | None = None) -> dict[str, Any]:

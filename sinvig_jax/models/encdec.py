@@ -44,7 +44,7 @@ from sinvig_jax.models.layers import (
 )
 from sinvig_jax.models.resnet import ResNet, resnet_stride
 
-PAD_ID, BOS_ID, EOS_ID = 0, 1, 2  # as sinvig_jax.tokenizer's ids / BIN_OFFSET / NUM_BINS (kept local: models do not
+PAD_ID = 0  # as sinvig_jax.tokenizer.PAD_ID / BIN_OFFSET / NUM_BINS (kept local: models do not
 BIN_OFFSET, NUM_BINS = 4, 1000  # import the data stack)
 RELATION_RANKS = 4  # as sinvig_jax.input_pipeline.RELATION_RANKS
 ATTRIBUTE_HEADS = ("final", "image")  # where the prompt-independent region heads read (config.attribute_heads)
@@ -252,9 +252,8 @@ def reply_means(embeds: jnp.ndarray, tokens: jnp.ndarray, markers: Any, offset: 
                              "close the dialogue context (train fills them: prompts.context_close)")
         for ids in markers:
             words &= ~_covers(tokens, ids)
-        last = jax.lax.cummax(jnp.where(_starts(tokens, close), jnp.arange(n)[None], -1), axis=1)[:, -1:]
-        words &= (last < 0) | (jnp.arange(n)[None] < last)  # nothing from the last closing quote on
-        words &= (tokens != EOS_ID) & (tokens != BOS_ID)
+        last = jnp.where(_starts(tokens, close), jnp.arange(n)[None], -1).max(axis=1, keepdims=True)
+        words &= (last < 0) | (jnp.arange(n)[None] < last)  # nothing from the last closing quote on (EOS too)
     member = (index[..., None] == jnp.arange(1, n + 1)) & words[..., None]  # [B, L, U]
     count = member.sum(axis=1)  # [B, U] tokens per utterance
     sums = jnp.einsum("blu,bld->bud", member.astype(embeds.dtype), embeds)
