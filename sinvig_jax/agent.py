@@ -285,12 +285,13 @@ class Agent:
 
     @classmethod
     def load(cls, checkpoint_dir: str, *, tokenizer_path: str | None = None, which: str = "latest",
-             **options) -> Agent:
+             weights: str = "auto", **options) -> Agent:
         """Loads checkpoint, config and tokenizer once. The tokenizer is `config.tokenizer.path` unless
-        `tokenizer_path` is given (a relative path is tried from the cwd, then from the checkpoint dir)."""
+        `tokenizer_path` is given (a relative path is tried from the cwd, then from the checkpoint dir).
+        `weights`: the moving average or the trained parameters (checkpoint.load_for_inference)."""
         from sinvig_jax import checkpoint as ckpt_lib
 
-        config, variables, step = ckpt_lib.load_for_inference(checkpoint_dir, which=which)
+        config, variables, step = ckpt_lib.load_for_inference(checkpoint_dir, which=which, weights=weights)
         path = tokenizer_path or config.get("tokenizer", {}).get("path", "")
         if not path:
             raise FileNotFoundError(f"checkpoint {checkpoint_dir!r} names no tokenizer (config.tokenizer.path): "

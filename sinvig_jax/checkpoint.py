@@ -9,12 +9,15 @@ only a tmp directory that is never listed as a step; the previous checkpoint sta
 from __future__ import annotations
 
 import json
+import logging
 import os
 from typing import Any
 
 import jax
 import ml_collections
 import orbax.checkpoint as ocp
+
+log = logging.getLogger("sinvig_jax.checkpoint")
 
 
 class CheckpointNotFoundError(FileNotFoundError):
@@ -89,8 +92,18 @@ def resolve(path: str, which: str = "latest") -> tuple[str, int]:
     raise CheckpointNotFoundError(f"no checkpoint under {path!r} (expected {path}/checkpoints/<step>/state)")
 
 
-def load_for_inference(path: str, *, which: str = "latest") -> tuple[ml_collections.ConfigDict, Any, int]:
-    """(config, params pytree of numpy arrays, step) from a workdir, for agents and evaluation."""
+WEIGHTS = ("auto", "ema", "raw")
+
+
+def load_for_inference(path: str, *, which: str = "latest", weights: str = "auto"
+                       ) -> tuple[ml_collections.ConfigDict, Any, int]:
+    """(config, params pytree of numpy arrays, step) from a workdir, for agents and evaluation.
+
+    weights: 'auto' serves the moving average of the parameters where the run kept one
+    (train.ema_decay > 0), else the trained ones; 'ema' insists on the average; 'raw' takes the trained
+    parameters themselves."""
+    if weights not in WEIGHTS:
+        raise ValueError(f"weights must be one of {WEIGHTS}, got {weights!r}")
     root, step = resolve(path, which)
     mngr = _manager(root, max_to_keep=None, read_only=True)
     meta = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
@@ -98,7 +111,13 @@ def load_for_inference(path: str, *, which: str = "latest") -> tuple[ml_collecti
     restored = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
     state = restored.state
     mngr.close()
-    variables = {"params": state["params"]}
+    ema = state.get("ema_params")
+    if weights == "ema" and not ema:
+        raise ValueError(f"checkpoint {root}/{step} holds no moving average of its parameters (trained with "
+                         "train.ema_decay=0): load it with weights='raw' or 'auto'")
+    served = "ema" if ema and weights != "raw" else "raw"
+    log.info("loaded %s/%d: the %s parameters", root, step, "moving average of the" if served == "ema" else "trained")
+    variables = {"params": ema if served == "ema" else state["params"]}
     if state.get("batch_stats"):
         variables["batch_stats"] = state["batch_stats"]
     return config, jax.tree.map(lambda x: x, variables), step

@@ -118,9 +118,10 @@ def parse_crossval(spec: str, default: dict[str, str]) -> tuple[list[dict[str, s
 
 
 def load_assignment(dirs: dict[str, str], *, names: dict[str, str] | None = None, tokenizer: str | None = None,
-                    data_dir: str | None = None, which: str = "latest") -> RoleAssignment:
+                    data_dir: str | None = None, which: str = "latest", weights: str = "auto") -> RoleAssignment:
     names = names or {}
-    roles = {r: load_role(d, name=names.get(d), tokenizer_path=tokenizer, data_dir=data_dir, which=which)
+    roles = {r: load_role(d, name=names.get(d), tokenizer_path=tokenizer, data_dir=data_dir, which=which,
+                          weights=weights)
              for r, d in dirs.items()}
     return RoleAssignment(**roles)
 
@@ -353,7 +354,7 @@ def run(args: argparse.Namespace, argv: Sequence[str], scorer=None) -> dict[str,
                         progress=not args.no_progress)
     cv_assignments, cv_names = parse_crossval(args.crossval, default) if args.crossval else ([], {})
     main_dirs = default if all(default.values()) else cv_assignments[0]
-    load = dict(tokenizer=args.tokenizer, which=args.which)
+    load = dict(tokenizer=args.tokenizer, which=args.which, weights=args.weights)
     roles = load_assignment(main_dirs, names=cv_names, data_dir=args.data, **load)
     data_dir = args.data or str(roles.guesser.config.data.dir)
     data = EvalData.load(data_dir, args.split, args.max_examples)
@@ -398,6 +399,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--guesser", help="workdir of the Guesser")
     p.add_argument("--oracle", help="workdir of the Oracle")
     p.add_argument("--which", default="latest", choices=("latest", "best"), help="checkpoint of each workdir")
+    p.add_argument("--weights", default="auto", choices=("auto", "ema", "raw"),
+                   help="auto: the moving average of the parameters where the run kept one (train.ema_decay), "
+                        "else the trained ones; raw: the trained ones")
     p.add_argument("--data", help="record directory (default: the Guesser checkpoint's config.data.dir)")
     p.add_argument("--split", default="test", help="record file stem: test, val, hri, ...")
     p.add_argument("--out", required=True, help="results JSON; the markdown goes next to it (.md)")

@@ -20,8 +20,8 @@ NO_DECAY_NAMES = ("bias", "scale", "head_scale")
 
 def hparams(c: ml_collections.ConfigDict, total_steps: int, warmup_of: int | None = None
             ) -> dict[str, np.ndarray]:
-    """The schedule's numbers (`config.optim`'s rates, warmup and end fractions, and the run's length)
-    as float32 / int32 scalars. The trainer passes them into its jitted step as arrays, so the compiled
+    """The schedule's numbers (`config.optim`'s rates, weight decays, warmup and end fractions, and the
+    run's length) as float32 / int32 scalars. The trainer passes them into its jitted step as arrays, so the compiled
     step does not depend on them: a sweep over the rate or the length of a run reuses the programs of
     the persistent compilation cache instead of compiling every batch width again.
 
@@ -32,6 +32,8 @@ def hparams(c: ml_collections.ConfigDict, total_steps: int, warmup_of: int | Non
     if warmup_of is not None and warmup_of != total_steps:
         frac = np.float32(max(1, round(float(c.warmup_frac) * warmup_of)) / total_steps)
     return {"lr": np.float32(c.lr), "muon_lr": np.float32(c.get("muon_lr", c.lr)),
+            "weight_decay": np.float32(c.weight_decay),
+            "muon_weight_decay": np.float32(c.get("muon_weight_decay", 0.0)),
             "warmup_frac": frac, "end_lr_frac": np.float32(c.end_lr_frac),
             "total_steps": np.int32(total_steps)}
 
@@ -110,7 +112,7 @@ def muon_dimension_numbers(params: Any) -> Any:
     return jax.tree_util.tree_map_with_path(spec, params)
 
 
-def decoupled_weight_decay(schedule: optax.Schedule, weight_decay: float, mask: Any
+def decoupled_weight_decay(schedule: optax.Schedule, weight_decay: Any, mask: Any
                            ) -> optax.GradientTransformation:
     """Adds -schedule(step) * weight_decay * param to the updates of the parameters `mask` (a tree of
     bools or a function of the params) selects: AdamW's decay, after an optimiser that has none."""
@@ -149,14 +151,14 @@ def make_optimizer(c: ml_collections.ConfigDict, total_steps: int, hp: dict[str,
         ratio = hp["muon_lr"] / hp["lr"]
         muon = optax.contrib.muon(
             lambda step: schedule(step) * ratio, ns_steps=int(c.get("muon_ns_steps", 5)), beta=c.muon_beta,
-            weight_decay=c.muon_weight_decay,
+            weight_decay=hp["muon_weight_decay"],
             weight_decay_mask=decay_mask, adam_learning_rate=schedule, adam_b1=c.b1, adam_b2=c.b2,
             eps=c.eps, adam_weight_decay=0.0, muon_weight_dimension_numbers=muon_dimension_numbers)
         # optax's Muon decays every parameter of its AdamW side; the decay mask applies here instead
         adam_decay = lambda params: jax.tree.map(  # noqa: E731
             lambda keep, dims: keep and dims is None, decay_mask(params), muon_dimension_numbers(params),
             is_leaf=lambda x: x is None or isinstance(x, MuonDimensionNumbers))
-        return optax.chain(clip, muon, decoupled_weight_decay(schedule, c.weight_decay, adam_decay)), schedule
+        return optax.chain(clip, muon, decoupled_weight_decay(schedule, hp["weight_decay"], adam_decay)), schedule
     tx = optax.chain(
-        clip, optax.adamw(schedule, b1=c.b1, b2=c.b2, eps=c.eps, weight_decay=c.weight_decay, mask=decay_mask))
+        clip, optax.adamw(schedule, b1=c.b1, b2=c.b2, eps=c.eps, weight_decay=hp["weight_decay"], mask=decay_mask))
     return tx, schedule

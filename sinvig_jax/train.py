@@ -86,6 +86,7 @@ class TrainState:
     opt_state: Any
     batch_stats: Any  # {} unless the ResNet uses BatchNorm
     nonfinite: jax.Array  # count of skipped non-finite updates (checked on the host at log time)
+    ema_params: Any = dataclasses.field(default_factory=dict)  # {} unless train.ema_decay > 0 (ema_decay_at)
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -334,6 +335,22 @@ def loss_hparams(config: ml_collections.ConfigDict) -> dict[str, np.ndarray]:
     return out
 
 
+def ema_decay(config: ml_collections.ConfigDict) -> float:
+    """`train.ema_decay` (0 = no moving average of the parameters), checked to lie in [0, 1)."""
+    d = float(config.train.get("ema_decay", 0.0) or 0.0)
+    if not 0.0 <= d < 1.0:
+        raise ValueError(f"train.ema_decay must be in [0, 1) (0 = off), got {d}")
+    return d
+
+
+def ema_decay_at(decay: jax.Array, step: jax.Array) -> jax.Array:
+    """The moving average's decay after `step` updates: min(decay, (1 + step) / (10 + step)), the warmup
+    of TensorFlow's ExponentialMovingAverage(num_updates=...), so that the first updates' weights, far from
+    the trained ones, do not linger in the average of a short run."""
+    t = step.astype(jnp.float32)
+    return jnp.minimum(decay, (1.0 + t) / (10.0 + t))
+
+
 def make_train_step(model, tx: optax.GradientTransformation, schedule, config: ml_collections.ConfigDict):
     label_smoothing = float(config.train.label_smoothing)
     bin_sigma = float(config.train.get("bin_label_sigma", 0.0))
@@ -349,12 +366,13 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
     const_weights = loss_hparams(config)
     const_scale = task_loss_scale(config)  # None (all 1): no scaling in the constants' program
     const_scale = None if const_scale is None else jnp.asarray(const_scale)
+    const_ema = ema_decay(config)  # > 0: the state carries ema_params (init_state), updated every step
 
     def train_step(state: TrainState, batch: dict[str, jax.Array], hp: dict[str, jax.Array] | None = None
                    ) -> tuple[TrainState, dict[str, jax.Array]]:
         # hp (optim.hparams as arrays, and loss_hparams if the caller adds them): the rates, the schedule's
         # numbers and the loss weights as inputs of the compiled step, not constants in it (one program
-        # for a sweep's arms); None: those of `tx` / `schedule` / the config
+        # for a sweep's arms); None: those of `tx` / `schedule` / the config. hp["ema_decay"] likewise.
         tx_, schedule_ = (tx, schedule) if hp is None else optim.make_optimizer(config.optim, 0, hp)
         traced = hp is not None and "task_scale" in hp
         lw = hp if traced else const_weights
@@ -392,10 +410,17 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
         # A non-finite step is not applied: the state (and every later checkpoint) stays good, and the
         # host stops the run at the next log step with a clear message.
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)  # noqa: E731
-        new_state = TrainState(step=state.step + 1, params=keep(new_params, state.params),
+        new_params = keep(new_params, state.params)
+        ema = state.ema_params
+        if const_ema:  # a skipped (non-finite) step leaves the average as it was
+            d = ema_decay_at(hp["ema_decay"] if hp is not None and "ema_decay" in hp else const_ema, state.step)
+            d = jnp.where(ok, d, 1.0)
+            ema = jax.tree.map(lambda e, p: (d * e.astype(jnp.float32) + (1 - d) * p.astype(jnp.float32)
+                                             ).astype(e.dtype), ema, new_params)
+        new_state = TrainState(step=state.step + 1, params=new_params,
                                opt_state=keep(new_opt, state.opt_state),
                                batch_stats=keep(new_stats, state.batch_stats),
-                               nonfinite=state.nonfinite + (~ok).astype(jnp.int32))
+                               nonfinite=state.nonfinite + (~ok).astype(jnp.int32), ema_params=ema)
         loss_k, w_k = task_sums(tok_loss, weights, batch["task_id"])
         corr_k, _ = task_sums(correct, weights, batch["task_id"])
         metrics = {"loss": loss, "accuracy": correct.sum() / jnp.maximum(weights.sum(), 1.0),
@@ -413,8 +438,11 @@ def init_state(model, tx, config: ml_collections.ConfigDict, rng: jax.Array) -> 
 
     variables = init_variables(model, rng)
     params = variables["params"]
+    # the moving average starts at the initial weights (its warmup, ema_decay_at, soon forgets them)
+    ema = jax.tree.map(jnp.copy, params) if ema_decay(config) else {}
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
-                      batch_stats=variables.get("batch_stats", {}), nonfinite=jnp.zeros((), jnp.int32))
+                      batch_stats=variables.get("batch_stats", {}), nonfinite=jnp.zeros((), jnp.int32),
+                      ema_params=ema)
 
 
 def warm_start(state: TrainState, path: str, shardings: TrainState) -> TrainState:
@@ -442,7 +470,8 @@ def warm_start(state: TrainState, path: str, shardings: TrainState) -> TrainStat
             lambda k, old, sh, got=got: jax.device_put(np.asarray(got[keystr(k)], old.dtype), sh),
             ours, getattr(shardings, name))
     log.info("initialised params from %s (step %d); optimiser state and step start fresh", path, step)
-    return dataclasses.replace(state, params=loaded["params"], batch_stats=loaded["batch_stats"])
+    ema = jax.tree.map(jnp.copy, loaded["params"]) if state.ema_params else {}
+    return dataclasses.replace(state, params=loaded["params"], batch_stats=loaded["batch_stats"], ema_params=ema)
 
 
 def state_shardings(abstract_state: TrainState, mesh) -> TrainState:
@@ -670,12 +699,15 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
 
     replicated = NamedSharding(mesh, P())
     loss_weights = loss_hparams(config)
+    ema_on = bool(ema_decay(config))
+    if ema_on:  # a step input too: another decay compiles nothing new
+        loss_weights["ema_decay"] = np.float32(ema_decay(config))
 
     def run_hparams(total: int) -> dict[str, jax.Array]:
         """optim.hparams for a run of `total` steps (the warmup of train.total_steps) and the loss weights
         (loss_hparams), as replicated arrays: the compiled step takes them as inputs, so a length a time
         budget sets, or another rate or loss weight, compiles nothing."""
-        h = optim.hparams(config.optim, total, warmup_of=max_steps) | loss_weights
+        h = optim.hparams(config.optim, total, warmup_of=max_steps) | loss_weights  # (and ema_decay)
         return {k: jax.make_array_from_callback(np.shape(v), replicated, lambda i, v=v: np.asarray(v)[i])
                 for k, v in h.items()}
 
@@ -699,8 +731,15 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
         eval_every = 0
 
     def run_eval(state) -> dict[str, float]:
-        variables = {"params": state.params, **({"batch_stats": state.batch_stats} if state.batch_stats else {})}
-        return evaluate_val(variables, eval_step, grounder, val_batches, tok_batches)
+        """val/* of the model a checkpoint serves (the moving average when train.ema_decay > 0), and then
+        val_raw/* of the trained weights themselves, which say what the average adds."""
+        stats = {"batch_stats": state.batch_stats} if state.batch_stats else {}
+        out = evaluate_val({"params": state.ema_params if ema_on else state.params, **stats}, eval_step, grounder,
+                           val_batches, tok_batches)
+        if ema_on:
+            raw = evaluate_val({"params": state.params, **stats}, eval_step, grounder, val_batches, tok_batches)
+            out |= {k.replace("val/", "val_raw/", 1): v for k, v in raw.items()}
+        return out
 
     # -- loop -------------------------------------------------------------------------------------
     writer = MetricWriter(workdir, enabled=is_main)

@@ -1,9 +1,11 @@
 """train(): a resumed run continues the same loss curve as an uninterrupted one; checkpoints, metrics
 files and the crash-safety of checkpoint directories."""
 
+import functools
 import json
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -40,8 +42,9 @@ def full_and_resumed(cfg, tmp_path_factory):
 def runs(tiny_world, tmp_path_factory):
     """The module's one pair of runs, in configs/tabletop_tiny.py's shape: length-bucketed batches (windows
     of 3 batches, so the step-4 checkpoint is one batch into the second window) and the region heads
-    (their targets through the pipeline). The other tests reuse its workdirs and compiled programs."""
-    cfg = tiny_train_config(tiny_world, total_steps=8, log_every=1, ckpt_every=4, eval_every=0)
+    (their targets through the pipeline), with a moving average of the parameters (train.ema_decay). The
+    other tests reuse its workdirs and compiled programs."""
+    cfg = tiny_train_config(tiny_world, total_steps=8, log_every=1, ckpt_every=4, eval_every=0, ema_decay=0.9)
     cfg.data.update(length_buckets=(32, 48), dec_length_buckets=(8,), bucket_window=3)
     cfg.model.region_heads = True
     return full_and_resumed(cfg, tmp_path_factory)
@@ -57,6 +60,26 @@ def assert_resumed_exactly(runs):
 
 def test_resume_matches_uninterrupted(runs):
     assert_resumed_exactly(runs)
+    _, full, part, _ = runs  # the moving average too was saved and restored
+    for weights in ("ema", "raw"):
+        a, b = (ckpt_lib.load_for_inference(w, weights=weights)[1]["params"] for w in (full, part))
+        jax.tree.map(functools.partial(np.testing.assert_allclose, rtol=1e-5, atol=1e-6), a, b)
+
+
+def test_checkpoints_serve_the_moving_average_unless_told_otherwise(runs, tiny_checkpoint):
+    _, full, _, _ = runs
+    (_, auto, _), (_, ema, _), (_, raw, _) = (ckpt_lib.load_for_inference(full, weights=w)
+                                              for w in ("auto", "ema", "raw"))
+    jax.tree.map(np.testing.assert_array_equal, auto, ema)
+    assert not np.allclose(ema["params"]["token_embed"]["embedding"], raw["params"]["token_embed"]["embedding"])
+    # a checkpoint without one (train.ema_decay=0): auto and raw serve its parameters, ema is refused
+    _, plain, _ = ckpt_lib.load_for_inference(tiny_checkpoint)
+    jax.tree.map(np.testing.assert_array_equal, plain, ckpt_lib.load_for_inference(tiny_checkpoint, weights="raw")[1])
+    with pytest.raises(ValueError, match=r"holds no moving average of its parameters \(trained with "
+                                         r"train.ema_decay=0\): load it with weights='raw' or 'auto'"):
+        ckpt_lib.load_for_inference(tiny_checkpoint, weights="ema")
+    with pytest.raises(ValueError, match=r"weights must be one of \('auto', 'ema', 'raw'\), got 'best'"):
+        ckpt_lib.load_for_inference(full, weights="best")
 
 
 def test_resume_with_another_model_config_is_refused(runs):

@@ -95,20 +95,21 @@ def resolve_tokenizer_path(config: ml_collections.ConfigDict, *, override: str |
     raise FileNotFoundError(f"tokenizer {path!r} of the checkpoint not found; pass --tokenizer PATH")
 
 
-_LOADED: dict[tuple[str, str | None], Role] = {}
+_LOADED: dict[tuple[str, str, str], Role] = {}
 
 
 def load_role(path: str, *, name: str | None = None, tokenizer_path: str | None = None,
-              data_dir: str | None = None, which: str = "latest") -> Role:
-    """A checkpoint workdir -> Role (each workdir is restored once per process)."""
+              data_dir: str | None = None, which: str = "latest", weights: str = "auto") -> Role:
+    """A checkpoint workdir -> Role (each workdir is restored once per process). `weights`:
+    checkpoint.load_for_inference's (the moving average of the parameters where the run kept one)."""
     from sinvig_jax.checkpoint import load_for_inference
 
-    key = (os.path.abspath(path), which)
+    key = (os.path.abspath(path), which, weights)
     if key not in _LOADED:
         import jax
         import jax.numpy as jnp
 
-        config, variables, step = load_for_inference(path, which=which)
+        config, variables, step = load_for_inference(path, which=which, weights=weights)
         variables = jax.tree.map(jnp.asarray, variables)  # on the device once, not per call
         tok = tk.Tokenizer.load(resolve_tokenizer_path(config, override=tokenizer_path, data_dir=data_dir))
         if tok.vocab_size > int(config.model.vocab_size):
