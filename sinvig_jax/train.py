@@ -532,7 +532,8 @@ def check_resumable(saved: dict[str, Any], config: ml_collections.ConfigDict, wo
     a head, the image size) would either fail deep inside the checkpoint library or, for fields that
     leave the shapes alone, silently continue a different model. Fields present in only one of the
     two (a config from an older version) are not compared. Nor is another optimiser (`optim.name`):
-    its state has another structure. Other sections (steps, data, the optimiser's settings) may change
+    its state has another structure, nor a moving average turned on or off (`train.ema_decay` 0 against
+    > 0). Other sections (steps, data, the optimiser's settings) may change
     between runs, e.g. a longer schedule; the data's files may not (`TrainIterator.set_state` refuses
     a saved position on other files)."""
     name_then, name_now = saved.get("optim", {}).get("name"), config.optim.get("name")
@@ -541,6 +542,13 @@ def check_resumable(saved: dict[str, Any], config: ml_collections.ConfigDict, wo
                          f"{name_then!r}, whose state does not fit optim.name={name_now!r}; resume it with "
                          f"--config.optim.name={name_then} or start a new --workdir (train.init_from= starts "
                          f"from its weights with a fresh optimiser)")
+    ema_then, ema_now = float(saved.get("train", {}).get("ema_decay", 0.0) or 0.0), ema_decay(config)
+    if bool(ema_then) != bool(ema_now):  # another decay > 0 is fine (a step input); on / off is another state
+        raise ValueError(f"workdir {workdir!r} holds a checkpoint (step {step}) trained with train.ema_decay="
+                         f"{ema_then}, whose state {'holds a' if ema_then else 'has no'} moving average of the "
+                         f"parameters, and train.ema_decay={ema_now} {'needs' if ema_now else 'has no place for'} "
+                         f"one; resume it with --config.train.ema_decay={ema_then} or start a new --workdir "
+                         f"(train.init_from= starts from its weights)")
     now = json.loads(config.model.to_json_best_effort())
     before = saved.get("model", {})
     diff = {k: (before[k], now[k]) for k in sorted(set(before) & set(now)) if before[k] != now[k]}
@@ -685,7 +693,10 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
             log.info("time budget: resuming with the checkpoint's run length, %d steps", total_steps)
         abstract_sharded = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
                                         abstract, shardings)
-        restored, data_state = ckpt.restore(start, abstract_sharded.as_dict())
+        target = abstract_sharded.as_dict()
+        if "ema_decay" not in saved.get("train", {}):  # a checkpoint from before train.ema_decay: no such entry
+            target.pop("ema_params")  # (check_resumable refused it with the average on)
+        restored, data_state = ckpt.restore(start, target)
         state = TrainState(**restored)
         train_iter.set_state(data_state)
         log.info("resumed from step %d", start)

@@ -106,6 +106,18 @@ def test_resume_with_another_optimiser_is_refused(runs):
     assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == before
 
 
+def test_resume_without_the_moving_average_is_refused(runs):
+    cfg, _, part, _ = runs
+    other = cfg.copy_and_resolve_references()
+    other.train.ema_decay = 0.0
+    before = sorted(os.listdir(os.path.join(part, "checkpoints")))
+    with pytest.raises(ValueError, match=r"trained with train.ema_decay=0.9, whose state holds a moving average of the "
+                                         r"parameters, and train.ema_decay=0.0 has no place for one; resume it "
+                                         r"with --config.train.ema_decay=0.9"):
+        train.train(other, part)
+    assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == before
+
+
 def test_bucketed_run_compiles_each_width_once_and_trains_the_region_heads(runs):
     _, full, _, _ = runs
     rows = read_jsonl(os.path.join(full, "metrics.jsonl"))
