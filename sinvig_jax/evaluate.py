@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from sinvig_jax import metrics, setup_cli_logging
+from sinvig_jax.checkpoint import WEIGHTS
 from sinvig_jax.evaluators import EVALUATORS, default_evals
 from sinvig_jax.evaluators.common import ROLE_NAMES, EvalData, Role, RoleAssignment, load_role
 from sinvig_jax.prompts import Task
@@ -399,7 +400,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--guesser", help="workdir of the Guesser")
     p.add_argument("--oracle", help="workdir of the Oracle")
     p.add_argument("--which", default="latest", choices=("latest", "best"), help="checkpoint of each workdir")
-    p.add_argument("--weights", default="auto", choices=("auto", "ema", "raw"),
+    p.add_argument("--weights", default="auto", choices=WEIGHTS,
                    help="auto: the moving average of the parameters where the run kept one (train.ema_decay), "
                         "else the trained ones; raw: the trained ones")
     p.add_argument("--data", help="record directory (default: the Guesser checkpoint's config.data.dir)")

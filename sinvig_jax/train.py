@@ -709,16 +709,16 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     log.info("model %s: %.2fM parameters", config.model.get("variant", ""), n_params / 1e6)
 
     replicated = NamedSharding(mesh, P())
-    loss_weights = loss_hparams(config)
-    ema_on = bool(ema_decay(config))
-    if ema_on:  # a step input too: another decay compiles nothing new
-        loss_weights["ema_decay"] = np.float32(ema_decay(config))
+    ema = ema_decay(config)
+    ema_on = bool(ema)
+    # the loss weights (loss_hparams) and the moving average's decay: inputs of the step beside optim.hparams
+    step_inputs = loss_hparams(config) | ({"ema_decay": np.float32(ema)} if ema_on else {})
 
     def run_hparams(total: int) -> dict[str, jax.Array]:
-        """optim.hparams for a run of `total` steps (the warmup of train.total_steps) and the loss weights
-        (loss_hparams), as replicated arrays: the compiled step takes them as inputs, so a length a time
-        budget sets, or another rate or loss weight, compiles nothing."""
-        h = optim.hparams(config.optim, total, warmup_of=max_steps) | loss_weights  # (and ema_decay)
+        """optim.hparams for a run of `total` steps (the warmup of train.total_steps), the loss weights and
+        the average's decay, as replicated arrays: the compiled step takes them as inputs, so a length a time
+        budget sets, or another rate, weight or decay, compiles nothing."""
+        h = optim.hparams(config.optim, total, warmup_of=max_steps) | step_inputs
         return {k: jax.make_array_from_callback(np.shape(v), replicated, lambda i, v=v: np.asarray(v)[i])
                 for k, v in h.items()}
 
