@@ -311,6 +311,7 @@ class Agent:
         from sinvig_jax.models import build_model, init_variables
         from sinvig_jax.train import resolve_turn_markers
 
+        config = config.copy_and_resolve_references()  # the caller's config stays as it was
         resolve_turn_markers(config, tokenizer)  # a model that finds the utterances needs this tokenizer's markers
         variables = jax.jit(lambda r: init_variables(build_model(config.model), r))(jax.random.key(seed))
         options.setdefault("name", f"random{seed}")

@@ -264,6 +264,15 @@ def test_load_errors(tiny_checkpoint, tmp_path, tokenizer):
     assert (a.beam_size, a.max_turns, a.stop_threshold, a.max_text_len) == (2, 4, 0.5, 6)
 
 
+def test_random_agent_leaves_the_callers_config_alone(tiny_inference, tokenizer):
+    """Agent.random fills a reply-embedding model's turn markers from the tokenizer on its own copy."""
+    config = tiny_inference[0].copy_and_resolve_references()
+    config.model.reply_embed = True
+    a = Agent.random(config, tokenizer, seed=1, **OPTIONS)
+    assert not config.model.get("turn_markers")  # the caller's config is unchanged
+    assert a.config.model.turn_markers and a.config.model.reply_embed
+
+
 def test_buckets():
     assert agent_lib.power_of_two_buckets(64) == (1, 2, 4, 8, 16, 32, 64)
     assert agent_lib.power_of_two_buckets(96, 32) == (32, 64, 96)
