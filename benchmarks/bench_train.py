@@ -83,6 +83,7 @@ def build_arm(config, bs: int, enc_len: int, dec_len: int, compiler_options: dic
     """One compiled train step with its state and batch, compile seconds and XLA's FLOPs per step.
     `compiler_options`: XLA debug options for this compile only (e.g. {'xla_cpu_use_onednn': True})."""
     m = config.model
+    fill_shape_only_markers(m)  # random token batches (profile_step.py builds its arm here too)
     model = build_model(m)
     tx, schedule = optim.make_optimizer(config.optim, 1000)
     # the arm's mesh (config.mesh) over the first data x fsdp devices (all of them for a -1 axis), so
@@ -142,7 +143,6 @@ def main(argv=None) -> int:
     for name, ov in arms.items():
         config = config_lib.config_from_cli(a.config, ov)
         m = config.model
-        fill_shape_only_markers(m)  # random token batches
         bs = a.batch or config.data.batch_size
         enc_len, dec_len = a.enc_len or m.max_enc_text_len, a.dec_len or m.max_dec_len
         if not (0 < enc_len <= m.max_enc_text_len and 0 < dec_len <= m.max_dec_len):
