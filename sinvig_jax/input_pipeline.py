@@ -91,6 +91,7 @@ handler: `ocp.args.Composite(..., data=grain.checkpoint.CheckpointSave(it))` to 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import io
 import logging
 import os
@@ -853,14 +854,17 @@ class TrainIterator(grain.DatasetIterator):
     """The training batches: a grain iterator that also counts skipped records (checkpointable)."""
 
     def __init__(self, parent: grain.DatasetIterator, sources: Sequence[tuple[str, float, int]],
-                 file_bytes: Mapping[str, int] | None = None):
+                 file_bytes: Mapping[str, int] | None = None, file_digests: Mapping[str, str] | None = None):
         super().__init__(parent)
         self.sources = list(sources)  # (name, epochs per round, length)
-        # per source name: {"records": n, "bytes": file size}, saved with the state so that a resume
-        # on other files (a regenerated or grown split) is refused instead of silently reading
-        # other batches than the run it continues
+        # per source name: {"records": n, "bytes": file size, "sample_sha256": `file_fingerprint`},
+        # saved with the state so that a resume on other files (a regenerated or grown split) is
+        # refused instead of silently reading other batches than the run it continues
         self.files = {name: {"records": n, "bytes": int(file_bytes[name])}
                       for name, _, n in self.sources} if file_bytes else {}
+        for name, digest in (file_digests or {}).items():
+            if name in self.files:
+                self.files[name]["sample_sha256"] = str(digest)
         self.counters = dict.fromkeys(COUNTER_NAMES, 0)
 
     def __next__(self) -> dict[str, np.ndarray]:
@@ -875,13 +879,16 @@ class TrainIterator(grain.DatasetIterator):
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restores a position saved by get_state. ValueError when the state was saved on other source
-        files (another record count or byte size; states saved before the files were recorded are not
-        checked): the position indexes a shuffle of those files, so the batches would not be the ones
+        files (another record count, byte size or sampled content, `file_fingerprint`; states saved
+        before the files were recorded are not checked, those saved before the fingerprint are checked
+        on the size): the position indexes a shuffle of those files, so the batches would not be the ones
         the saved run went on to read."""
         then = state.get("files")
-        if then and self.files and then != self.files:
-            changed = [f"{name}: {_describe(then.get(name))} then, {_describe(self.files.get(name))} now"
-                       for name in sorted(set(then) | set(self.files)) if then.get(name) != self.files.get(name)]
+        changed = [f"{name}: {_describe(then.get(name), self.files.get(name))} then, "
+                   f"{_describe(self.files.get(name), then.get(name))} now"
+                   for name in sorted(set(then) | set(self.files))
+                   if _differ(then.get(name), self.files.get(name))] if then and self.files else []
+        if changed:
             raise ValueError("the training data changed since this iterator state was saved (" + "; ".join(changed)
                              + "): resuming would read other batches than the run it continues. Resume on the "
                              "files it was trained on, or start a new workdir (train.init_from= starts from "
@@ -897,8 +904,44 @@ class TrainIterator(grain.DatasetIterator):
         return f"TrainIterator(sources={self.sources})"
 
 
-def _describe(entry: Mapping[str, int] | None) -> str:
-    return "absent" if entry is None else f"{entry['records']} records in {entry['bytes']} bytes"
+def _differ(a: Mapping[str, Any] | None, b: Mapping[str, Any] | None) -> bool:
+    """Whether two `TrainIterator.files` entries name other files; only the fields both have count (a
+    state saved before the content fingerprint was recorded has records and bytes only)."""
+    if a is None or b is None:
+        return a is not b
+    return any(a[k] != b[k] for k in set(a) & set(b))
+
+
+def _describe(entry: Mapping[str, Any] | None, other: Mapping[str, Any] | None = None) -> str:
+    if entry is None:
+        return "absent"
+    out = f"{entry['records']} records in {entry['bytes']} bytes"
+    same_size = other is not None and all(entry.get(k) == other.get(k) for k in ("records", "bytes"))
+    if same_size and "sample_sha256" in entry:  # the size alone would not tell them apart
+        out += f" with sampled sha256 {entry['sample_sha256'][:16]}"
+    return out
+
+
+FINGERPRINT_BLOCK = 1 << 16  # bytes per sampled block
+FINGERPRINT_BLOCKS = 32  # blocks: the first, the last and evenly spaced ones between
+
+
+def file_fingerprint(path: str) -> str:
+    """sha256 (hex) of the file's size and of FINGERPRINT_BLOCKS blocks of FINGERPRINT_BLOCK bytes
+    spread over it, first and last included (the whole file when it is that small): 2 MiB read per
+    file at any size, so a regenerated split of the same size but other records is told apart from a
+    byte-identical rewrite without hashing gigabytes at every start."""
+    size = os.path.getsize(path)
+    h = hashlib.sha256(str(size).encode())
+    with open(path, "rb") as f:
+        if size <= FINGERPRINT_BLOCK * FINGERPRINT_BLOCKS:
+            h.update(f.read())
+        else:
+            last = size - FINGERPRINT_BLOCK
+            for i in range(FINGERPRINT_BLOCKS):
+                f.seek(last * i // (FINGERPRINT_BLOCKS - 1))
+                h.update(f.read(FINGERPRINT_BLOCK))
+    return h.hexdigest()
 
 
 def _process(process_index: int | None, process_count: int | None) -> tuple[int, int]:
@@ -999,7 +1042,8 @@ def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int |
         per_worker = 2 if buckets is None else max(2, buckets[0])
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=per_worker))
     train_it = TrainIterator(iter(it), [(n, w, ln) for (n, w, _), ln in zip(sources, lengths, strict=True)],
-                             {n: os.path.getsize(p) for n, p in zip(names, paths, strict=True)})
+                             {n: os.path.getsize(p) for n, p in zip(names, paths, strict=True)},
+                             {n: file_fingerprint(p) for n, p in zip(names, paths, strict=True)})
     log.info("mixture: %s (weights are epochs per round: a bigger file takes a bigger share)", ", ".join(
         f"{name} {n} records x {w:g} = {100 * w * n / train_it.examples_per_round:.1f}% of examples"
         for name, w, n in train_it.sources))

@@ -325,6 +325,16 @@ def test_state_refused_on_changed_files_and_kept_on_identical_ones(tokenizer, tm
                                          r"12 records in \d+ bytes now\): resuming would read other batches"):
         grown.set_state(state)
     assert "b:" not in str(pytest.raises(ValueError, grown.set_state, state).value)  # only what changed
+
+    _write(tmp_path / "a.arrayrecord", 10, "c")  # other records of the same count and size: the content tells
+    assert (tmp_path / "a.arrayrecord").stat().st_size == size_a
+    other = ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
+    with pytest.raises(ValueError, match=rf"a: 10 records in {size_a} bytes with sampled sha256 [0-9a-f]{{16}} then"):
+        other.set_state(state)
+    no_digest = json.loads(json.dumps(state))  # a state saved before the fingerprint: size checks only
+    for entry in no_digest["files"].values():
+        del entry["sample_sha256"]
+    other.set_state(no_digest)
     older = {k: v for k, v in state.items() if k != "files"}  # a state saved before the files were recorded
     grown.set_state(older)
 
