@@ -854,17 +854,13 @@ class TrainIterator(grain.DatasetIterator):
     """The training batches: a grain iterator that also counts skipped records (checkpointable)."""
 
     def __init__(self, parent: grain.DatasetIterator, sources: Sequence[tuple[str, float, int]],
-                 file_bytes: Mapping[str, int] | None = None, file_digests: Mapping[str, str] | None = None):
+                 files: Mapping[str, Mapping[str, Any]] | None = None):
         super().__init__(parent)
         self.sources = list(sources)  # (name, epochs per round, length)
-        # per source name: {"records": n, "bytes": file size, "sample_sha256": `file_fingerprint`},
-        # saved with the state so that a resume on other files (a regenerated or grown split) is
-        # refused instead of silently reading other batches than the run it continues
-        self.files = {name: {"records": n, "bytes": int(file_bytes[name])}
-                      for name, _, n in self.sources} if file_bytes else {}
-        for name, digest in (file_digests or {}).items():
-            if name in self.files:
-                self.files[name]["sample_sha256"] = str(digest)
+        # per source name: `file_entry` ({"records", "bytes", "sample_sha256"}), saved with the state so
+        # that a resume on other files (a regenerated or grown split) is refused instead of silently
+        # reading other batches than the run it continues
+        self.files = {name: dict(entry) for name, entry in (files or {}).items()}
         self.counters = dict.fromkeys(COUNTER_NAMES, 0)
 
     def __next__(self) -> dict[str, np.ndarray]:
@@ -883,12 +879,11 @@ class TrainIterator(grain.DatasetIterator):
         before the files were recorded are not checked, those saved before the fingerprint are checked
         on the size): the position indexes a shuffle of those files, so the batches would not be the ones
         the saved run went on to read."""
-        then = state.get("files")
-        changed = [f"{name}: {_describe(then.get(name), self.files.get(name))} then, "
-                   f"{_describe(self.files.get(name), then.get(name))} now"
-                   for name in sorted(set(then) | set(self.files))
-                   if _differ(then.get(name), self.files.get(name))] if then and self.files else []
-        if changed:
+        then, now = state.get("files") or {}, self.files
+        changed = [f"{name}: {_describe(then.get(name), now.get(name))} then, "
+                   f"{_describe(now.get(name), then.get(name))} now"
+                   for name in sorted(set(then) | set(now)) if _differ(then.get(name), now.get(name))]
+        if then and now and changed:  # (a state saved before the files were recorded is not checked)
             raise ValueError("the training data changed since this iterator state was saved (" + "; ".join(changed)
                              + "): resuming would read other batches than the run it continues. Resume on the "
                              "files it was trained on, or start a new workdir (train.init_from= starts from "
@@ -924,6 +919,12 @@ def _describe(entry: Mapping[str, Any] | None, other: Mapping[str, Any] | None =
 
 FINGERPRINT_BLOCK = 1 << 16  # bytes per sampled block
 FINGERPRINT_BLOCKS = 32  # blocks: the first, the last and evenly spaced ones between
+
+
+def file_entry(path: str, records: int) -> dict[str, Any]:
+    """What a `TrainIterator` state records of one source file: its record count, size and
+    `file_fingerprint`."""
+    return {"records": int(records), "bytes": os.path.getsize(path), "sample_sha256": file_fingerprint(path)}
 
 
 def file_fingerprint(path: str) -> str:
@@ -1042,8 +1043,7 @@ def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int |
         per_worker = 2 if buckets is None else max(2, buckets[0])
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=per_worker))
     train_it = TrainIterator(iter(it), [(n, w, ln) for (n, w, _), ln in zip(sources, lengths, strict=True)],
-                             {n: os.path.getsize(p) for n, p in zip(names, paths, strict=True)},
-                             {n: file_fingerprint(p) for n, p in zip(names, paths, strict=True)})
+                             {n: file_entry(p, ln) for n, p, ln in zip(names, paths, lengths, strict=True)})
     log.info("mixture: %s (weights are epochs per round: a bigger file takes a bigger share)", ", ".join(
         f"{name} {n} records x {w:g} = {100 * w * n / train_it.examples_per_round:.1f}% of examples"
         for name, w, n in train_it.sources))
