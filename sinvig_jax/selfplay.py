@@ -1,16 +1,356 @@
-"""`python -m sinvig_jax.selfplay`: self-play data generation over the unlabeled pool.
+"""`python -m sinvig_jax.selfplay`: self-play data generation over the unlabeled pool (self-evolution).
 
-Not implemented yet (see the issues); exits non-zero."""
+    python -m sinvig_jax.selfplay --checkpoint workdirs/tabletop_r0 --data data/tabletop --out data/selfplay_r1
+    python -m sinvig_jax.selfplay ... --oracle workdirs/r0_other      # a role from another checkpoint
+    python -m sinvig_jax.selfplay ... --num_shards 4 --shard 2         # one of 4 hosts (records 2, 6, 10, ...)
+    python -m sinvig_jax.selfplay --out data/selfplay_r1 --merge       # once every shard is done
+
+The last round's model plays every role on each pool image (boxes only, no request or dialogue): a
+target is drawn among the image's boxes, the Oracle states a request for it, the stop predictor, the
+Questioner and the Oracle take turns, and the Guesser grounds the final box (`selfplay_engine`). A game
+is kept when that box hits the target (IoU > `--min_iou`, the paper's 0.5), with the image's caption by
+the same model (`--no_caption` to skip). Kept games are Records (`data_pipelines.records`) with source
+`selfplay_r<round>`, the pool's image, boxes and labels, the dialogue, and in `meta.selfplay` the IoU,
+the Guesser's box, the stop probabilities and the checkpoints of each role.
+
+Output (OUT):
+    run.json                 the settings that define the data; a resume with other settings is refused
+    parts/<name>-sSSSofNNN-cCCCCC.arrayrecord   the kept games of one chunk of one shard
+    parts/<name>-sSSSofNNN-cCCCCC.json          that chunk's counts (games, kept, turns, ...)
+    <name>.arrayrecord       every shard's kept games (the merge; at the end of a run with one shard)
+    summary.json             the counts over every chunk written so far
+    logs/sSSS/metrics.jsonl, logs/sSSS/tensorboard/   per-chunk metrics of each shard
+
+Each chunk is played, then published atomically (records, then counts); a restarted run skips the
+chunks whose records exist, so a crash loses at most the chunk in flight. A chunk's targets depend only
+on `--seed` and the pool index, so the same settings give the same games whatever the sharding. The
+merged file is what a training round mixes in: `--config.data.mixture.<name>=1.0` with the file in
+`data.dir`.
+"""
+
+from __future__ import annotations
 
 import argparse
+import glob
+import json
+import logging
+import os
 import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from data_pipelines import records as rec_lib
+
+log = logging.getLogger("sinvig_jax.selfplay")
+
+RUN_FILE, SUMMARY_FILE, PARTS_DIR = "run.json", "summary.json", "parts"
+ROLES = ("questioner", "guesser", "oracle", "stopper", "captioner")
+
+
+class SelfPlayError(ValueError):
+    """Settings or an output directory that self-play cannot go on with; the message says why."""
+
+
+# -- the data of one game ---------------------------------------------------------------------------
+
+
+def game_targets(n_boxes: int, pool_index: int, seed: int, games_per_image: int) -> list[int]:
+    """The target boxes of one pool image's games: distinct, drawn by (seed, pool index) alone."""
+    if n_boxes <= 0:
+        return []
+    order = np.random.default_rng((int(seed), int(pool_index))).permutation(n_boxes)
+    return [int(t) for t in order[:games_per_image]]
+
+
+def kept_record(pool: rec_lib.Record, pool_index: int, result, *, round_: int, caption: str,
+                roles: dict[str, str], pool_name: str) -> rec_lib.Record:
+    """The training Record of one successful game."""
+    return rec_lib.Record(
+        image=pool.image, width=pool.width, height=pool.height,
+        image_id=f"{pool.image_id}-t{result.target_index}", boxes=pool.boxes, labels=list(pool.labels),
+        target=result.target_index, request=result.request, turns=list(result.turns), caption=caption,
+        source=f"selfplay_r{round_}",
+        meta={"selfplay": {"round": int(round_), "iou": round(float(result.iou), 4),
+                           "box": [round(float(v), 2) for v in result.box],
+                           "stop_probs": [round(float(p), 4) for p in result.stop_probs],
+                           "stopped_by": result.stopped_by, "roles": roles},
+              "pool": {"file": pool_name, "index": int(pool_index), "image_id": pool.image_id,
+                       "source": pool.source}})
+
+
+def play_chunk(engine, captioner, pool: Sequence[rec_lib.Record], indices: Sequence[int], settings: dict[str, Any],
+               roles: dict[str, str]) -> tuple[list[rec_lib.Record], dict[str, Any]]:
+    """Plays the games of the pool records `indices` (one `engine.play` call, batched across them) and
+    returns the kept games' Records and the chunk's counts."""
+    from sinvig_jax.selfplay_engine import GameSpec
+
+    t0 = time.perf_counter()
+    counts = {"records": len(indices), "invalid_records": 0, "no_boxes": 0, "games": 0, "kept": 0,
+              "rejected_outputs": 0, "turns": 0, "kept_turns": 0, "stopped_by_predictor": 0, "iou_sum": 0.0}
+    games, owners = [], []
+    for rec, i in zip(pool, indices, strict=True):
+        try:
+            rec.validate()
+        except rec_lib.InvalidRecordError as e:
+            if not settings["skip_invalid"]:
+                raise rec_lib.InvalidRecordError(f"pool record {i}: {e} (--skip_invalid skips such records)") from e
+            log.warning("skipping pool record %d: %s", i, e)
+            counts["invalid_records"] += 1
+            continue
+        targets = game_targets(len(rec.boxes), i, settings["seed"], settings["games_per_image"])
+        if not targets:
+            counts["no_boxes"] += 1
+            continue
+        for t in targets:
+            games.append(GameSpec(image=rec.image, target_box=rec.boxes[t], image_id=rec.image_id, target_index=t))
+            owners.append((rec, i))
+    results = engine.play(games) if games else []
+    kept = [(r, o) for r, o in zip(results, owners, strict=True) if r.iou > settings["min_iou"]]
+    captions: dict[int, str] = {}
+    if kept and captioner is not None:
+        first: dict[int, rec_lib.Record] = {}
+        for _, (rec, i) in kept:
+            first.setdefault(i, rec)
+        for i, c in zip(first, captioner.caption_batch([rec.image for rec in first.values()]), strict=True):
+            captions[i] = c
+    out = []
+    for r, (rec, i) in kept:
+        record = kept_record(rec, i, r, round_=settings["round"], caption=captions.get(i, ""), roles=roles,
+                             pool_name=settings["pool_name"])
+        try:  # a model's text can still be unusable (e.g. an empty request): counted, not trained on
+            record.validate(require_dialogue=True, check_image=False)
+        except rec_lib.InvalidRecordError as e:
+            log.warning("dropping a kept game: %s", e)
+            counts["rejected_outputs"] += 1
+            continue
+        out.append(record)
+        counts["kept_turns"] += r.num_turns
+    counts.update(games=len(results), kept=len(out), turns=sum(r.num_turns for r in results),
+                  stopped_by_predictor=sum(r.stopped_by == "predictor" for r in results),
+                  iou_sum=float(sum(r.iou for r in results)), seconds=time.perf_counter() - t0)
+    return out, counts
+
+
+# -- files ------------------------------------------------------------------------------------------
+
+
+def _write_json(path: str, obj: Any) -> None:
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def part_stem(out: str, name: str, shard: int, num_shards: int, chunk: int) -> str:
+    return os.path.join(out, PARTS_DIR, f"{name}-s{shard:03d}of{num_shards:03d}-c{chunk:06d}")
+
+
+def shard_chunks(n_pool: int, shard: int, num_shards: int, chunk: int) -> list[list[int]]:
+    """The pool indices of each chunk of one shard: records shard, shard + num_shards, ... in chunks."""
+    mine = list(range(shard, n_pool, num_shards))
+    return [mine[s:s + chunk] for s in range(0, len(mine), chunk)]
+
+
+def check_run(out: str, run: dict[str, Any]) -> None:
+    """Writes OUT/run.json, or checks that an existing one has the same settings (names the others)."""
+    path = os.path.join(out, RUN_FILE)
+    if os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+        diff = sorted(k for k in set(old) | set(run) if old.get(k) != run.get(k))
+        if diff:
+            raise SelfPlayError(f"{path} was written with other settings: "
+                                + "; ".join(f"{k}: {old.get(k)!r} there, {run.get(k)!r} now" for k in diff)
+                                + ". Use another --out, or the same settings to resume.")
+    else:
+        os.makedirs(out, exist_ok=True)
+        _write_json(path, run)
+    os.makedirs(os.path.join(out, PARTS_DIR), exist_ok=True)
+
+
+def summarize_parts(out: str) -> dict[str, Any]:
+    """The counts over every published chunk of OUT (all shards), and OUT/summary.json."""
+    with open(os.path.join(out, RUN_FILE)) as f:
+        run = json.load(f)
+    total: dict[str, float] = {}
+    chunks = 0
+    for p in sorted(glob.glob(os.path.join(out, PARTS_DIR, f"{run['name']}-s*.json"))):
+        if not os.path.exists(p[:-len(".json")] + ".arrayrecord"):
+            continue  # counts of a chunk whose records were never published: it will be replayed
+        with open(p) as f:
+            for k, v in json.load(f).items():
+                total[k] = total.get(k, 0) + v
+        chunks += 1
+    games = total.get("games", 0)
+    s = {"name": run["name"], "chunks_done": chunks, "chunks_total": run["chunks_total"], **total,
+         "keep_rate": total.get("kept", 0) / games if games else 0.0,
+         "mean_turns": total.get("turns", 0) / games if games else 0.0,
+         "mean_kept_turns": total.get("kept_turns", 0) / total["kept"] if total.get("kept") else 0.0,
+         "mean_iou": total.get("iou_sum", 0.0) / games if games else 0.0,
+         "stopped_by_predictor": total.get("stopped_by_predictor", 0) / games if games else 0.0}
+    s.pop("iou_sum", None)
+    _write_json(os.path.join(out, SUMMARY_FILE), s)
+    return s
+
+
+def merge(out: str) -> tuple[str, int]:
+    """Writes OUT/<name>.arrayrecord from every chunk of every shard (shard-major, chunk order), once all
+    are published; raises SelfPlayError naming the missing ones otherwise."""
+    path = os.path.join(out, RUN_FILE)
+    if not os.path.exists(path):
+        raise SelfPlayError(f"{out} holds no self-play run ({RUN_FILE} missing)")
+    with open(path) as f:
+        run = json.load(f)
+    name, n = run["name"], int(run["num_shards"])
+    stems = [part_stem(out, name, s, n, c) for s in range(n)
+             for c in range(len(shard_chunks(run["pool_records"], s, n, run["chunk"])))]
+    missing = [os.path.basename(s) for s in stems if not os.path.exists(s + ".arrayrecord")]
+    if missing:
+        raise SelfPlayError(f"cannot merge {out}: {len(missing)} of {len(stems)} chunks are not done yet "
+                            f"({', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''}); run the shards first")
+
+    def every():
+        for s in stems:
+            yield from rec_lib.read_records(s + ".arrayrecord")
+
+    target = os.path.join(out, f"{name}.arrayrecord")
+    return target, rec_lib.write_records(target, every())
+
+
+# -- the run ----------------------------------------------------------------------------------------
+
+
+def load_roles(args) -> tuple[dict[str, Any], dict[str, str]]:
+    """One Agent per distinct checkpoint among the roles; {role: agent}, {role: 'dir@step'}."""
+    from sinvig_jax.agent import Agent
+
+    dirs = {r: getattr(args, r) or args.checkpoint for r in ROLES}
+    if not all(dirs.values()):
+        raise SelfPlayError("--checkpoint (or a checkpoint for every role) is required")
+    options = {k: v for k, v in {"beam_size": args.beam_size, "stop_threshold": args.stop_threshold,
+                                 "max_turns": args.max_turns}.items() if v is not None}
+    loaded: dict[str, Any] = {}
+    for d in dict.fromkeys(dirs.values()):
+        loaded[d] = Agent.load(d, tokenizer_path=args.tokenizer, weights=args.weights, max_batch=args.max_batch,
+                               **options)
+    agents = {r: loaded[d] for r, d in dirs.items()}
+    return agents, {r: a.name for r, a in agents.items()}
+
+
+def run(args) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    from sinvig_jax.input_pipeline import file_fingerprint
+    from sinvig_jax.metric_writers import MetricWriter
+    from sinvig_jax.selfplay_engine import SelfPlayEngine
+
+    if not 0 <= args.shard < args.num_shards:
+        raise SelfPlayError(f"--shard {args.shard} is not in [0, --num_shards {args.num_shards})")
+    if args.games_per_image < 1 or args.chunk < 1:
+        raise SelfPlayError("--games_per_image and --chunk must be at least 1")
+    pool_path = args.pool or os.path.join(args.data or "", f"{args.split}.arrayrecord")
+    reader = rec_lib.RecordReader(pool_path)  # FileNotFoundError names the file
+    n_pool = len(reader) if args.max_records is None else min(len(reader), args.max_records)
+    agents, roles = load_roles(args)
+    engine = SelfPlayEngine(agents["questioner"], guesser=agents["guesser"], oracle=agents["oracle"],
+                            stopper=agents["stopper"])
+    name = args.name or f"selfplay_r{args.round}"
+    settings = {"name": name, "round": args.round, "pool_name": os.path.basename(pool_path), "seed": args.seed,
+                "games_per_image": args.games_per_image, "min_iou": args.min_iou, "skip_invalid": args.skip_invalid}
+    defining = {k: v for k, v in settings.items() if k != "skip_invalid"}  # skipping may change on a resume
+    run_info = {**defining, "pool_records": n_pool, "pool_sha256": file_fingerprint(pool_path),
+                "chunk": args.chunk, "num_shards": args.num_shards, "roles": roles, "caption": not args.no_caption,
+                "max_turns": engine.max_turns, "stop_threshold": engine.stop_threshold,
+                "beam_size": agents["questioner"].beam_size,
+                "chunks_total": sum(len(shard_chunks(n_pool, s, args.num_shards, args.chunk))
+                                    for s in range(args.num_shards))}
+    check_run(args.out, run_info)
+    chunks = shard_chunks(n_pool, args.shard, args.num_shards, args.chunk)
+    todo = [c for c in range(len(chunks))
+            if not os.path.exists(part_stem(args.out, name, args.shard, args.num_shards, c) + ".arrayrecord")]
+    log.info("shard %d/%d: %d pool records in %d chunks, %d already done", args.shard, args.num_shards,
+             sum(map(len, chunks)), len(chunks), len(chunks) - len(todo))
+    writer = MetricWriter(os.path.join(args.out, "logs", f"s{args.shard:03d}"))
+    bar = tqdm(total=sum(len(chunks[c]) for c in todo), unit="image", disable=args.no_progress, desc="self-play")
+    played = kept = 0
+    t0 = time.perf_counter()
+    try:
+        for c in todo:
+            idx = chunks[c]
+            pool = [reader[i] for i in idx]
+            records, counts = play_chunk(engine, None if args.no_caption else agents["captioner"], pool, idx,
+                                         settings, roles)
+            stem = part_stem(args.out, name, args.shard, args.num_shards, c)
+            _write_json(stem + ".json", counts)  # counts first: a chunk is done once its records exist
+            rec_lib.write_records(stem + ".arrayrecord", records)
+            played, kept = played + counts["games"], kept + counts["kept"]
+            games = max(counts["games"], 1)
+            writer.write(played, {"selfplay/keep_rate": counts["kept"] / games,
+                                  "selfplay/mean_turns": counts["turns"] / games,
+                                  "selfplay/mean_iou": counts["iou_sum"] / games,
+                                  "selfplay/games_per_s": counts["games"] / max(counts["seconds"], 1e-9),
+                                  "selfplay/kept_total": kept})
+            bar.update(len(idx))
+            bar.set_postfix(kept=f"{kept}/{played}")
+    finally:
+        bar.close()
+        writer.close()
+        reader.close()
+    summary = summarize_parts(args.out)
+    summary["this_run"] = {"games": played, "kept": kept, "seconds": round(time.perf_counter() - t0, 2)}
+    if args.num_shards == 1 and summary["chunks_done"] == summary["chunks_total"]:
+        path, n = merge(args.out)
+        summary["merged"] = {"path": path, "records": n}
+    return summary
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m sinvig_jax.selfplay", description=__doc__)
-    p.parse_args(argv)
-    print("sinvig_jax.selfplay is not implemented yet", file=sys.stderr)
-    return 1
+    p = argparse.ArgumentParser(prog="python -m sinvig_jax.selfplay", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="output directory (resumed when it holds this run)")
+    p.add_argument("--merge", action="store_true", help="only merge OUT's finished shards into OUT/<name>.arrayrecord")
+    p.add_argument("--checkpoint", help="the model of every role (a train workdir)")
+    for r in ROLES:
+        p.add_argument(f"--{r}", default=None, help=f"the {r}'s checkpoint instead (default: --checkpoint)")
+    p.add_argument("--weights", default="auto", choices=("auto", "ema", "raw"))
+    p.add_argument("--tokenizer", default=None, help="tokenizer model (default: the checkpoint config's)")
+    p.add_argument("--data", help="data directory holding <split>.arrayrecord")
+    p.add_argument("--split", default="unlabeled")
+    p.add_argument("--pool", default=None, help="the pool's record file instead of --data/--split")
+    p.add_argument("--max_records", type=int, default=None, help="the first N pool records only")
+    p.add_argument("--round", type=int, default=1, help="the round the data is for: source selfplay_r<round>")
+    p.add_argument("--name", default=None, help="the merged file's name (default selfplay_r<round>)")
+    p.add_argument("--games_per_image", type=int, default=1, help="games per pool image, on distinct targets")
+    p.add_argument("--min_iou", type=float, default=0.5, help="keep games whose final box has IoU above this")
+    p.add_argument("--chunk", type=int, default=256, help="pool records per published chunk")
+    p.add_argument("--num_shards", type=int, default=1, help="hosts sharing the pool")
+    p.add_argument("--shard", type=int, default=0, help="this host's shard (e.g. its process index)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max_batch", type=int, default=64, help="rows per model call")
+    p.add_argument("--beam_size", type=int, default=None)
+    p.add_argument("--max_turns", type=int, default=None)
+    p.add_argument("--stop_threshold", type=float, default=None)
+    p.add_argument("--no_caption", action="store_true", help="do not caption the kept games' images")
+    p.add_argument("--skip_invalid", action="store_true", help="skip (and count) pool records that do not validate")
+    p.add_argument("--no_progress", action="store_true")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        if args.merge:
+            path, n = merge(args.out)
+            summary = {**summarize_parts(args.out), "merged": {"path": path, "records": n}}
+        else:
+            summary = run(args)
+    except (SelfPlayError, rec_lib.InvalidRecordError, FileNotFoundError) as e:
+        print(f"selfplay: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=1, sort_keys=True))
+    return 0
 
 
 if __name__ == "__main__":
