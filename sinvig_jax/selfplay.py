@@ -278,6 +278,10 @@ def run(args) -> dict[str, Any]:
     writer = MetricWriter(os.path.join(args.out, "logs", f"s{args.shard:03d}"))
     bar = tqdm(total=sum(len(chunks[c]) for c in todo), unit="image", disable=args.no_progress, desc="self-play")
     played = kept = 0
+    before = 0  # games of this shard's chunks done by earlier runs: the metrics' step counts every game
+    for c in sorted(set(range(len(chunks))) - set(todo)):
+        with open(part_stem(args.out, name, args.shard, args.num_shards, c) + ".json") as f:
+            before += json.load(f)["games"]
     t0 = time.perf_counter()
     try:
         for c in todo:
@@ -290,7 +294,7 @@ def run(args) -> dict[str, Any]:
             rec_lib.write_records(stem + ".arrayrecord", records)
             played, kept = played + counts["games"], kept + counts["kept"]
             games = max(counts["games"], 1)
-            writer.write(played, {"selfplay/keep_rate": counts["kept"] / games,
+            writer.write(before + played, {"selfplay/keep_rate": counts["kept"] / games,
                                   "selfplay/mean_turns": counts["turns"] / games,
                                   "selfplay/mean_iou": counts["iou_sum"] / games,
                                   "selfplay/games_per_s": counts["games"] / max(counts["seconds"], 1e-9),

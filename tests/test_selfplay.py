@@ -132,6 +132,8 @@ def test_the_command_resumes_refuses_other_settings_and_shards(tiny_checkpoint, 
     assert _run(out, pool) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["this_run"]["games"] == 2 and summary["games"] == 5
+    metrics = [json.loads(line) for line in open(out / "logs" / "s000" / "metrics.jsonl")]
+    assert [m["step"] for m in metrics] == [2, 4, 5, 4]  # the replayed chunk at its place in the count
     assert merged.read_bytes() == first
 
     # other settings into the same output are refused, naming what differs
