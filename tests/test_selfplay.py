@@ -133,7 +133,7 @@ def test_the_command_resumes_refuses_other_settings_and_shards(tiny_checkpoint, 
     summary = json.loads(capsys.readouterr().out)
     assert summary["this_run"]["games"] == 2 and summary["games"] == 5
     metrics = [json.loads(line) for line in open(out / "logs" / "s000" / "metrics.jsonl")]
-    assert [m["step"] for m in metrics] == [2, 4, 5, 4]  # the replayed chunk at its place in the count
+    assert [m["step"] for m in metrics] == [2, 4, 5, 5]  # the step: the shard's games done so far, all runs
     assert merged.read_bytes() == first
 
     # other settings into the same output are refused, naming what differs
