@@ -85,6 +85,7 @@ def play_chunk(engine, captioner, pool: Sequence[rec_lib.Record], indices: Seque
                roles: dict[str, str]) -> tuple[list[rec_lib.Record], dict[str, Any]]:
     """Plays the games of the pool records `indices` (one `engine.play` call, batched across them) and
     returns the kept games' Records and the chunk's counts."""
+    from sinvig_jax.agent import prepare_image
     from sinvig_jax.selfplay_engine import GameSpec
 
     t0 = time.perf_counter()
@@ -104,20 +105,18 @@ def play_chunk(engine, captioner, pool: Sequence[rec_lib.Record], indices: Seque
         if not targets:
             counts["no_boxes"] += 1
             continue
+        image = prepare_image(rec.image)  # decoded once: the image's games (and its caption) share it
         for t in targets:
-            games.append(GameSpec(image=rec.image, target_box=rec.boxes[t], image_id=rec.image_id, target_index=t))
-            owners.append((rec, i))
+            games.append(GameSpec(image=image, target_box=rec.boxes[t], image_id=rec.image_id, target_index=t))
+            owners.append((rec, i, image))
     results = engine.play(games) if games else []
     kept = [(r, o) for r, o in zip(results, owners, strict=True) if r.iou > settings["min_iou"]]
     captions: dict[int, str] = {}
     if kept and captioner is not None:
-        first: dict[int, rec_lib.Record] = {}
-        for _, (rec, i) in kept:
-            first.setdefault(i, rec)
-        for i, c in zip(first, captioner.caption_batch([rec.image for rec in first.values()]), strict=True):
-            captions[i] = c
+        first = {i: image for _, (_, i, image) in kept}  # one caption per image with a kept game
+        captions = dict(zip(first, captioner.caption_batch(list(first.values())), strict=True))
     out = []
-    for r, (rec, i) in kept:
+    for r, (rec, i, _) in kept:
         record = kept_record(rec, i, r, round_=settings["round"], caption=captions.get(i, ""), roles=roles,
                              pool_name=settings["pool_name"])
         try:  # a model's text can still be unusable (e.g. an empty request): counted, not trained on

@@ -18,7 +18,8 @@ Batching: each turn makes one batched call per role (stop, ask, answer) over the
 however many there are; the agents split a call into chunks of `max_batch` rows, pad each chunk to a
 power-of-two bucket and its encoder text to a length bucket, so jit compiles a bounded set of shapes.
 No Python loop runs per game around a model call (the per-game work is prompt building and
-tokenisation). The image half of the encoder (ResNet) runs once per game and model: each agent's
+tokenisation). The image half of the encoder (ResNet) runs once per image and model (games given the same
+PreparedImage object share it): each agent's
 `image_features` of all games are computed at its first call and stay on the device, and every later
 call passes the rows of the games still running (`ImageFeatures.take`), so a turn re-encodes only text.
 They are held for the whole `play` call (sinvig_huge: 32x32x1024 bfloat16, 2 MiB per game and model), so
@@ -133,10 +134,20 @@ class SelfPlayEngine:
                    for g, im in zip(games, images, strict=True)]  # BoxError for a target outside its image
         all_feats: dict[int, ImageFeatures] = {}  # id(agent) -> its features of every game's image
 
+        # games on one image (the same PreparedImage, e.g. several targets of a pool image) share its features
+        row_of: dict[int, int] = {}
+        distinct: list[PreparedImage] = []
+        for im in images:
+            if id(im) not in row_of:
+                row_of[id(im)] = len(distinct)
+                distinct.append(im)
+        image_row = np.asarray([row_of[id(im)] for im in images], np.int32)  # game -> its row in `distinct`
+
         def feats(agent: Agent, rows: Sequence[int]) -> ImageFeatures:
-            """`agent`'s image features of the games `rows` (all games' computed once, at its first call)."""
+            """`agent`'s image features of the games `rows` (each distinct image's computed once, at the
+            agent's first call)."""
             if id(agent) not in all_feats:
-                all_feats[id(agent)] = agent.image_features(images)
+                all_feats[id(agent)] = agent.image_features(distinct).take(image_row)
             return all_feats[id(agent)].take(rows)
 
         # -- requests: given, or stated by the Oracle (one batched call) ------------------------------------
