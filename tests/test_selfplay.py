@@ -104,16 +104,11 @@ def test_bad_pool_records_are_named_or_skipped_and_counted():
     assert all(r.caption == "" for r in kept)  # no captioner
 
 
-def _run(out, pool, *extra):
-    return selfplay.main(["--checkpoint", CKPT[0], "--pool", pool, "--out", str(out), "--chunk", "2",
-                          "--min_iou", "-1", "--no_progress", *extra])
-
-
-CKPT = []
-
-
 def test_the_command_resumes_refuses_other_settings_and_shards(tiny_checkpoint, tmp_path, capsys):
-    CKPT[:] = [tiny_checkpoint]
+    def _run(out, pool, *extra):
+        return selfplay.main(["--checkpoint", tiny_checkpoint, "--pool", pool, "--out", str(out), "--chunk", "2",
+                              "--min_iou", "-1", "--no_progress", *extra])
+
     pool = _write_pool(tmp_path / "pool.arrayrecord", 5)
     out = tmp_path / "sp"
     # --min_iou -1 keeps every game of the random model, so the records are there to compare
