@@ -7,8 +7,8 @@ With --mean_from STEP: instead of the table, the mean of each --keys metric over
 and the median logged examples/s of the whole run, and the seconds the run waited on compiles
 (`compile_s`, first steps included). The pointer and candidate metrics count only the
 logged batches that measured them: the trainer leaves them out of a batch without such labels, and
-metrics files written before it did (ninth session) show those batches as a loss of exactly 0, which
-is skipped here.
+metrics files written before it did (before 2026-12-17) show those batches as a loss of exactly 0,
+which is skipped here.
 """
 
 import argparse

@@ -8,7 +8,7 @@ agent answers with a box it is drawn onto `<image stem>_box<k>.png` next to the 
 grounds again. `/new` starts a new request on the same image, `/quit` (or EOF) ends. Each agent turn
 shows its latency and the stop predictor's p(yes, it is clear).
 
-stdin need not be a terminal: piped lines are read one per turn (and echoed), so a scripted session
+stdin need not be a terminal: piped lines are read one per turn (and echoed), so a scripted conversation
 is `printf 'the red one\\nthe left one\\n' | python -m sinvig_jax.chat --checkpoint W --image I --request R`.
 """
 

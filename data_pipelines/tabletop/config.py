@@ -51,20 +51,17 @@ class WorldConfig:
     p_clutter: float = 0.4
     p_selector_request: float = 0.08  # ordinal / relational requests in the common splits
     p_affordance_request: float = 0.06
-    # the refer split's requests (all unambiguous): ordinal / relational selectors ('the second cup from
-    # the left', 'the cup near the bowl') and pointing gestures, the rest attributes; RefCOCO's share of
-    # relational expressions. 0 and 0: attributes only (the world before the twenty-third session, whose
-    # R0 reached 61-66% test against 68% with 0.2 selectors: BENCHMARKS.md)
+    # the refer split's requests (all unambiguous): shares of ordinal / relational selectors ('the second
+    # cup from the left', 'the cup near the bowl') and of pointing gestures, the rest attributes (0.2:
+    # about RefCOCO's share of relational expressions; 0 and 0: attributes only)
     p_refer_selector: float = 0.2
     p_refer_gesture: float = 0.0
     p_heldout_target: float = 0.2  # val/test: fraction of targets drawn from the held-out combos
     heldout_in_unlabeled: bool = True  # the self-evolution pool may show held-out combos
     max_turns: int = 5
     # twins.arrayrecord, written with train: counterfactual twins of the train dialogues at these turns
-    # (data_pipelines/tabletop/twins.py: the 'last' yes / no turn, the default, every 'yn' turn, 'all'
-    # turns; '' none). R0 did not gain from them until its questions carried their answers
-    # (model.reply_embed); with that, +3 points of val + test in two seeds (BENCHMARKS.md, twenty-eighth
-    # session). A world written before this default (none) gets them from `--update`.
+    # (data_pipelines/tabletop/twins.py: the 'last' yes / no turn, every 'yn' turn, 'all' turns; '' none).
+    # A world written without them gets them from `--update`.
     twin_turns: str = "last"
 
     def __post_init__(self):
