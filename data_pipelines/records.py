@@ -170,6 +170,32 @@ class Record:
         return self
 
 
+# -- dialogue variants -------------------------------------------------------------------------
+# A polished game (sinvig_jax.polish) carries its accepted rewrites in meta["variants"]:
+# [{"variant": "enriched" | "simplified" | ..., "request": str, "turns": [[q, a], ...]}, ...].
+
+
+def variants(record: Record) -> list[Record]:
+    """The record once per dialogue variant in its meta (itself alone when it has none)."""
+    out = []
+    for v in record.meta.get("variants") or ():
+        try:
+            out.append(dataclasses.replace(record, request=str(v["request"]),
+                                           turns=[(str(q), str(a)) for q, a in v["turns"]]))
+        except (KeyError, TypeError, ValueError) as e:
+            raise InvalidRecordError(f"record {record.name}: malformed meta.variants entry {v!r} ({e})") from e
+    return out or [record]
+
+
+def pick_variant(record: Record, rng: np.random.Generator) -> Record:
+    """One of the record's dialogue variants, drawn with `rng` (the paper draws one per example); a
+    record without variants is returned as it is and draws nothing from `rng`."""
+    if not record.meta.get("variants"):
+        return record
+    options = variants(record)
+    return options[int(rng.integers(len(options)))]
+
+
 # -- files -------------------------------------------------------------------------------------
 
 

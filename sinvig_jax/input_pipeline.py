@@ -681,6 +681,7 @@ class _ToExample:
         try:
             record = rec_lib.Record.from_bytes(self.sources[sid][idx])
             rng = np.random.default_rng((self.seed, self.keys[sid], epoch, idx))
+            record = rec_lib.pick_variant(record, rng)  # a polished game: one of its rewrites per example
             ex = sample_example(record, self.tok, self.config, rng, self.weights[sid])
         except _Unlabeled as e:
             return {_REJECT_KEY: "unlabeled", "msg": f"{where}: {e}"}
