@@ -74,18 +74,18 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
     c.optim.lr = 2e-3  # AdamW's peak rate (embeddings, heads, norms, biases)
     c.optim.schedule = "cosine"
-    c.optim.warmup_frac = 0.015  # 72 steps of train.total_steps (a time budget keeps them)
+    c.optim.warmup_frac = 0.015  # of train.total_steps (a time budget keeps the cap's warmup)
     # Muon on the hidden matrices (optim.muon_dimension_numbers: attention, FFN, image projection and
     # ResNet convolutions) at its own peak rate; AdamW at optim.lr on the rest.
     # --config.optim.name=adamw switches it off.
     c.optim.name = "muon"
     c.optim.muon_lr = 0.02
 
-    # The run's length: as many steps as fit in train.time_budget_s of wall time at the measured pace
-    # (compiles, evals and checkpoints counted; process start-up and exit come on top), at most
-    # train.total_steps. --config.train.time_budget_s=0 gives a fixed run of total_steps.
-    c.train.total_steps = 4800
-    c.train.time_budget_s = 1150.0
+    # A fixed number of steps, so the same seed gives the same weights on any machine. A wall-clock budget
+    # is an explicit option: --config.train.time_budget_s=1150 runs as many steps as fit in it at the
+    # measured pace, at most total_steps (set it higher, e.g. 4800, for a fast machine).
+    c.train.total_steps = 3000
+    c.train.time_budget_s = 0.0
     c.train.log_every = 25
     c.train.eval_every = 550
     c.train.eval_batches = 10  # the whole val split (300 dialogues; the last batch padded)

@@ -4,8 +4,8 @@
 #   bash launch/sweep.sh data.tasks.caption 0 0.25     (weight 0 switches a task off)
 # Arms over the rates and the schedule's numbers (optim.lr, muon_lr, warmup_frac, end_lr_frac,
 # train.total_steps) run the same compiled programs: with train.compile_cache on, only the first arm compiles.
-# Under a config's train.time_budget_s (tabletop_tiny's) every arm gets the steps its pace allows in the
-# same wall time; for the same steps in every arm: EXTRA="--config.train.time_budget_s=0 --config.train.total_steps=1700".
+# Every arm runs the config's fixed train.total_steps; for the same wall time in every arm instead (each
+# gets the steps its pace allows): EXTRA="--config.train.time_budget_s=1150 --config.train.total_steps=4800".
 set -euo pipefail
 cd "$(dirname "$0")/.."
 KEY=${1:?usage: launch/sweep.sh CONFIG_KEY VALUE...}
