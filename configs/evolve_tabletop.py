@@ -1,0 +1,85 @@
+"""Self-evolution on the tabletop world: R0 -> R1 -> R2 of the tiny model, on 2 CPU cores.
+
+  python -m sinvig_jax.evolve --config configs/evolve_tabletop.py --workdir workdirs/evolve
+  python -m sinvig_jax.evolve --config configs/evolve_tabletop.py --workdir workdirs/evolve \\
+      --config.r0_checkpoint=workdirs/tabletop_r0            # start from a trained R0
+  python -m sinvig_jax.evolve --config configs/evolve_tabletop.py:smoke --workdir /tmp/evolve_smoke   # minutes
+
+Ablations are overrides (launch/evolve_ablations.sh): `--config.polish.enabled=False` (raw self-play
+dialogues), `--config.data_mode=HO` (dialogue data only, no referring / detection / caption data).
+"""
+
+import ml_collections
+
+from configs import tabletop_tiny
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.seed = 0
+    c.rounds = 2  # R1..R<rounds> after R0
+    c.world = "data/tabletop"  # the tabletop world (written with its tokenizer when missing)
+    c.world_size = "default"  # default | small: the world's generator settings when it is written
+    c.r0_checkpoint = ""  # a trained R0 workdir; "" trains R0 with `train` into WORKDIR/r0/train
+    c.train = tabletop_tiny.get_config()  # R0's training config; every round starts from it
+    c.data_mode = "HE"  # HE: the world's dialogue + referring / detection / caption data; HO: dialogues only
+    c.dialogue_sources = ("train", "twins")  # the mixture sources that are dialogue data (HO keeps these)
+
+    c.round = ml_collections.ConfigDict()
+    c.round.epochs_generated = 1.0  # this round's self-play data, epochs per round (the paper: 1)
+    c.round.epochs_other = 0.1  # every other source, earlier rounds' self-play data included (the paper: 0.1)
+    c.round.steps = 0  # > 0: this many steps per round instead of the epochs' count
+    c.round.min_steps = 200  # at least this many steps per round
+    # overrides of `train` for R1.. (R(k) starts from R(k-1)'s weights with a fresh schedule)
+    c.round.overrides = ("optim.lr=5e-4", "optim.muon_lr=0.005", "optim.warmup_frac=0.1", "train.eval_every=0",
+                         "train.ckpt_every=100")
+
+    c.selfplay = ml_collections.ConfigDict()
+    c.selfplay.split = "unlabeled"
+    c.selfplay.games_per_image = 2
+    c.selfplay.max_records = 0  # 0 = the whole pool
+    c.selfplay.min_iou = 0.5
+    c.selfplay.chunk = 256
+    c.selfplay.caption = True
+
+    c.polish = ml_collections.ConfigDict()
+    c.polish.enabled = True
+    c.polish.llm = "local"  # local | local:FILE.gguf | openai:MODEL@URL | identity (no LLM: a control)
+    c.polish.max_games = 256  # polish the first N kept games (0 = all); the rest train raw
+    c.polish.fallback = "raw"  # a polished game with no accepted rewrite: raw | drop
+    c.polish.num_scenarios = 3
+    c.polish.max_tokens = 128
+    c.polish.llm_batch = 32
+    c.polish.chunk = 64
+    c.polish.min_iou = 0.5  # the round's Guesser must still ground a rewrite on the target
+
+    c.eval = ml_collections.ConfigDict()
+    c.eval.val = "val"  # split for the Guesser's val MT-VG
+    c.eval.test = "test"  # split for the full protocol (MT-VQG/VQA, MT-VG, IVG with the model and the user)
+    c.eval.hri = "hri"  # the HRI bench split ("" = none)
+    c.eval.max_examples = 0  # 0 = whole splits
+    c.eval.text_metrics = "BLEU-1,BLEU-4,ROUGE-L,METEOR,CIDEr"  # COCO metrics of MT-VQG / VQA (SPICE needs a download)
+    c.eval.crossval = True  # Table 3: each round's Questioner/Guesser with R0's Oracle and the reverse
+
+    if arg == "smoke":  # R0 -> R2 of a minute-sized model on a small world, for the tests
+        c.world = ""  # WORKDIR/world
+        c.world_size = "small"
+        t = c.train
+        t.model.update(d_model=32, num_heads=2, enc_layers=1, dec_layers=1, ffn_dim=64, resnet_width=8,
+                       resnet_stages=2, image_size=16, max_enc_text_len=64, max_dec_len=24, vocab_size=1152)
+        t.tokenizer.vocab_size = 1104
+        t.train.update(total_steps=4, time_budget_s=0.0, log_every=2, eval_every=0, ckpt_every=2, compile_cache="")
+        t.data.update(batch_size=8, num_workers=0, bucket_window=0, batch_shapes=())
+        c.round.min_steps = 2
+        c.round.steps = 2
+        c.round.overrides = ("train.eval_every=0", "train.ckpt_every=2")
+        c.selfplay.max_records = 8
+        c.selfplay.min_iou = -1.0  # keep every game: a 4-step model hits nothing, and the data must flow
+        c.polish.min_iou = -1.0
+        c.selfplay.chunk = 4
+        c.polish.llm = "identity"
+        c.polish.max_games = 4
+        c.polish.chunk = 2
+        c.eval.max_examples = 8
+        c.eval.text_metrics = "BLEU-1"
+    return c

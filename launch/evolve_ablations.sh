@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# The self-evolution series on the tabletop world and the paper's ablations, by config overrides only.
+# Each arm is one `python -m sinvig_jax.evolve` run (R0 -> R2) in its own workdir, resumable; all arms
+# start from the same trained R0 (launch/tabletop_r0.sh) except HO, whose R0 is trained on dialogues only.
+#   bash launch/evolve_ablations.sh [R0_WORKDIR] [ARM ...]      arms: main no_polish identity HO (default: all)
+#   SEED=1 bash launch/evolve_ablations.sh workdirs/tabletop_r0 main     another seed of the main series
+set -euo pipefail
+cd "$(dirname "$0")/.."
+[ -d .venv ] && . .venv/bin/activate
+R0=${1:-workdirs/tabletop_r0}
+shift $(( $# > 0 ? 1 : 0 )) || true
+ARMS=("$@")
+[ ${#ARMS[@]} -eq 0 ] && ARMS=(main no_polish identity HO)
+SEED=${SEED:-0}
+CONFIG=configs/evolve_tabletop.py
+for arm in "${ARMS[@]}"; do
+  case "$arm" in
+    main)      extra=(--config.r0_checkpoint="$R0") ;;                                 # polished with the local LLM
+    no_polish) extra=(--config.r0_checkpoint="$R0" --config.polish.enabled=False) ;;   # raw self-play dialogues
+    identity)  extra=(--config.r0_checkpoint="$R0" --config.polish.llm=identity) ;;    # the filter without rewrites
+    HO)        extra=(--config.data_mode=HO) ;;                                        # dialogue data only, R0 included
+    *) echo "unknown arm $arm (main no_polish identity HO)" >&2; exit 2 ;;
+  esac
+  python -m sinvig_jax.evolve --config "$CONFIG" --workdir "workdirs/evolve_${arm}_s${SEED}" \
+    --config.seed="$SEED" "${extra[@]}"
+done
