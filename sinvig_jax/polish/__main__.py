@@ -9,7 +9,7 @@ Per game: key points, scenarios, an enriched rewrite for one scenario, a simplif
 (`sinvig_jax/polish/prompts.py`); each rewrite is kept only if it parses with the game's turn structure,
 keeps each answer's meaning and the round's Guesser (`--checkpoint`) still grounds it on the target
 (`sinvig_jax/polish/run.py`). Output OUT, laid out as `sinvig_jax.chunked` says, plus:
-    llm_cache.sqlite           every prompt's completion (a resumed run asks the LLM nothing twice)
+    llm_cache/                every prompt's completion (a resumed run asks the LLM nothing twice)
     parts/*.examples.jsonl     before / after / why for the first games of every chunk (`read_examples`)
     summary.json               the counts so far: acceptance per step and variant, rejection reasons
     logs/sSSS/                 per-chunk metrics (JSONL + TensorBoard)
@@ -32,7 +32,7 @@ from sinvig_jax.polish import prompts as pr
 from sinvig_jax.polish.run import Settings, polish_chunk
 
 log = logging.getLogger("sinvig_jax.polish")
-SUMMARY_FILE, CACHE_FILE, EXAMPLES_SUFFIX = "summary.json", "llm_cache.sqlite", ".examples.jsonl"
+SUMMARY_FILE, CACHE_DIR, EXAMPLES_SUFFIX = "summary.json", "llm_cache", ".examples.jsonl"
 
 
 def summarize(out: str) -> dict[str, Any]:
@@ -63,8 +63,10 @@ def load_guesser(args):
 def make_llm(args):
     from sinvig_jax import llm as llm_lib
 
+    if args.llm == "identity":
+        return pr.IdentityLLM()
     backend = llm_lib.make(args.llm, **({"max_batch": args.llm_batch} if args.llm.startswith("local") else {}))
-    return llm_lib.cached(backend, os.path.join(args.out, CACHE_FILE))
+    return llm_lib.cached(backend, os.path.join(args.out, CACHE_DIR))
 
 
 def run(args, *, llm=None, guesser=None) -> dict[str, Any]:
@@ -156,7 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", help="kept self-play games (a .arrayrecord, e.g. OUT/selfplay_r1.arrayrecord)")
     p.add_argument("--checkpoint", help="the round's model: its Guesser re-grounds every rewrite")
     p.add_argument("--tokenizer", default=None, help="tokenizer model (default: the checkpoint config's)")
-    p.add_argument("--llm", default="local", help="LLM backend: local | local:FILE.gguf | openai:MODEL@URL")
+    p.add_argument("--llm", default="local", help="LLM backend: local | local:FILE.gguf | openai:MODEL@URL | identity "
+                   "(no LLM: every rewrite is the dialogue itself, a control)")
     p.add_argument("--llm_batch", type=int, default=32, help="prompts per local LLM call")
     p.add_argument("--name", default="polished_r1", help="the merged file's name")
     p.add_argument("--max_games", type=int, default=None, help="the first N games only")
