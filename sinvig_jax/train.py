@@ -33,7 +33,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from sinvig_jax import checkpoint as ckpt_lib
-from sinvig_jax import config_lib, optim, prompts, setup_cli_logging
+from sinvig_jax import cli, config_lib, optim, prompts, setup_cli_logging
 from sinvig_jax.input_pipeline import REGION_KEYS, RELATION_KEYS, TASKS  # task_id in batches indexes TASKS
 from sinvig_jax.metric_writers import MetricWriter
 from sinvig_jax.models import build_model
@@ -45,7 +45,13 @@ log = logging.getLogger("sinvig_jax.train")
 
 
 class NonFiniteLossError(RuntimeError):
-    pass
+    """A step whose loss, gradients or new state were not finite: the run stopped before saving it."""
+
+
+def all_finite(tree: Any) -> jax.Array:
+    """bool scalar: every floating value of `tree` is finite (True for a tree without any)."""
+    checks = [jnp.isfinite(x).all() for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.stack(checks).all() if checks else jnp.bool_(True)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -406,9 +412,12 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
         grad_norm = optax.tree.norm(grads)
         updates, new_opt = tx_.update(grads, state.opt_state, state.params)
         new_params = optax.apply_updates(state.params, updates)
-        ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-        # A non-finite step is not applied: the state (and every later checkpoint) stays good, and the
-        # host stops the run at the next log step with a clear message.
+        # A step is applied only when its loss, gradients and new state are finite; the new parameters are
+        # tested by their norm, so weights whose squares overflow (~1e19, e.g. from lr=1e30) count as
+        # diverged too. Otherwise the old state is kept (every later checkpoint stays good), `nonfinite`
+        # counts the step, and the host stops the run before its next save or log (`check_finite`).
+        ok = (jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(optax.tree.norm(new_params))
+              & all_finite(new_opt) & all_finite(new_stats))
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)  # noqa: E731
         new_params = keep(new_params, state.params)
         ema = state.ema_params
@@ -636,6 +645,38 @@ def resolve_turn_markers(config: ml_collections.ConfigDict, tokenizer: Any) -> N
         fill_or_check("context_close", prompts.context_close(tokenizer), "is not this tokenizer's closing quote")
 
 
+def intervals(config: ml_collections.ConfigDict) -> tuple[int, int]:
+    """(train.log_every, train.ckpt_every): steps between log rows and between checkpoints, 0 = none but
+    the last step's (as eval_every 0 is no eval). ValueError naming the key for a negative one."""
+    out = []
+    for key in ("log_every", "ckpt_every"):
+        v = config.train.get(key, 0)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or int(v) != v or v < 0:
+            raise ValueError(f"train.{key} must be a whole number of steps >= 0 (0 = only at the last step), "
+                             f"got {v!r}")
+        out.append(int(v))
+    return out[0], out[1]
+
+
+def check_finite(state: TrainState, before: int, step: int, ckpt: ckpt_lib.Checkpointer,
+                 metrics: dict[str, Any] | None = None) -> None:
+    """Raises NonFiniteLossError when a step of this run was skipped as non-finite (the train step kept the
+    state from before it; `before` is the count the resumed checkpoint holds) or the logged loss is not
+    finite. Called before every save and log row, so no skipped step's state is saved and the last
+    checkpoint is the last good state."""
+    skipped = int(jax.device_get(state.nonfinite)) - before
+    if skipped <= 0 and (metrics is None or np.isfinite(metrics["loss"])):
+        return
+    ckpt.wait()
+    latest = ckpt.latest_step()
+    kept = (f"the last checkpoint (step {latest}) is intact and resumes" if latest is not None
+            else "no checkpoint was written")
+    seen = "" if metrics is None else f"; at step {step} loss={metrics['loss']}, grad_norm={metrics['grad_norm']}"
+    raise NonFiniteLossError(f"non-finite loss, gradient or update at or before step {step} ({max(skipped, 1)} "
+                             f"step(s) skipped{seen}): nothing after it was applied or saved, {kept}. Lower "
+                             "optim.lr or check the data")
+
+
 def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | None = None) -> dict[str, Any]:
     """Trains (or resumes) in `workdir`; returns the final metrics. `stop_after` ends early at that step
     (tests use it to simulate an interrupted run). Called from a script, keep the call under
@@ -649,6 +690,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     budget = float(config.train.get("time_budget_s", 0.0) or 0.0)
     if budget < 0:
         raise ValueError(f"train.time_budget_s must be >= 0 s (0 = off), got {budget}")
+    log_every, ckpt_every = intervals(config)
     os.makedirs(workdir, exist_ok=True)
     is_main = jax.process_index() == 0
     if config.train.get("compile_cache"):
@@ -753,7 +795,10 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
         return out
 
     # -- loop -------------------------------------------------------------------------------------
-    writer = MetricWriter(workdir, enabled=is_main)
+    # rows of steps after the checkpoint resumed from were written by a run that died before saving them:
+    # dropped, so the resumed run's rows are the only ones of those steps
+    writer = MetricWriter(workdir, enabled=is_main, resume_step=start)
+    nonfinite_before = int(jax.device_get(state.nonfinite))  # skipped steps the checkpoint already counted
     from tqdm import tqdm
 
     def ends(total: int) -> int:
@@ -800,14 +845,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
             else:
                 n_log += 1
             bar.update(1)
-            if step % config.train.log_every == 0 or step == end:
+            if (log_every and step % log_every == 0) or step == end:
                 m = jax.device_get(metrics)
-                nonfinite = int(jax.device_get(state.nonfinite))
-                if nonfinite or not np.isfinite(m["loss"]):
-                    raise NonFiniteLossError(
-                        f"non-finite loss or gradient at or before step {step} (loss={m['loss']}, grad_norm="
-                        f"{m['grad_norm']}); the update was not applied and the last checkpoint "
-                        f"(step {ckpt.latest_step()}) is intact. Lower optim.lr or check the data.")
+                check_finite(state, nonfinite_before, step, ckpt, m)
                 dt = time.perf_counter() - t_log
                 row = {k: m[k] for k in ("loss", "accuracy", "grad_norm", "lr")}
                 row.update(region_log_row(m))
@@ -820,7 +860,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                         step, elapsed, budget, float(np.median(paces[-8:])),
                         max_steps=max_steps, eval_every=eval_every,
                         eval_s=float(np.mean(eval_s)) if eval_s else BUDGET_EVAL_GUESS_S,
-                        ckpt_every=int(config.train.ckpt_every),
+                        ckpt_every=ckpt_every,
                         ckpt_s=float(np.mean(ckpt_s)) if ckpt_s else BUDGET_CKPT_GUESS_S)
                     total = process0_value(total)  # every process must run the same steps
                     if total != total_steps:
@@ -850,7 +890,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                 last.update(eval_metrics)
                 log.info("step %d: %s", step, eval_metrics)
                 t_log, n_log = time.perf_counter(), 0
-            if step % config.train.ckpt_every == 0 or step == end:
+            if (ckpt_every and step % ckpt_every == 0) or step == end:
+                check_finite(state, nonfinite_before, step, ckpt)  # never save a skipped step's state
                 t_ckpt = time.perf_counter()
                 run_config = config
                 if total_steps != max_steps:  # the length a budget set, for a resumed run to keep
@@ -897,20 +938,20 @@ def main(argv=None) -> int:
     p.add_argument("--coordinator", default=None, help="host:port of process 0 (with --multihost)")
     p.add_argument("--num_processes", type=int, default=None)
     p.add_argument("--process_id", type=int, default=None)
+    cli.add_debug_flag(p)
     a = p.parse_args(argv)
     if a.stop_after is not None and a.stop_after < 1:
         p.error(f"--stop_after must be a step >= 1, got {a.stop_after}")
-    config = config_lib.config_from_cli(a.config, overrides)
-    setup_cli_logging()
-    if a.multihost:
-        initialize_multihost(a.coordinator, a.num_processes, a.process_id)
-    try:
+
+    def run() -> None:
+        config = config_lib.config_from_cli(a.config, overrides)
+        setup_cli_logging()
+        if a.multihost:
+            initialize_multihost(a.coordinator, a.num_processes, a.process_id)
         final = train(config, a.workdir, stop_after=a.stop_after)
-    except (NonFiniteLossError, FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    print({k: round(float(v), 4) for k, v in final.items() if v is not None})
-    return 0
+        print({k: round(float(v), 4) for k, v in final.items() if v is not None})
+
+    return cli.run(run, debug=a.debug, user_errors=cli.USER_ERRORS + (NonFiniteLossError,))
 
 
 if __name__ == "__main__":
