@@ -10,6 +10,11 @@ shows its latency and the stop predictor's p(yes, it is clear).
 
 stdin need not be a terminal: piped lines are read one per turn (and echoed), so a scripted conversation
 is `printf 'the red one\\nthe left one\\n' | python -m sinvig_jax.chat --checkpoint W --image I --request R`.
+Lines are UTF-8: a piped line that is not ends the run with an error naming it; at a terminal it is
+asked for again.
+
+A checkpoint, image or tokenizer that cannot be used is one line, `error: ... (<file>)`, exit 2
+(`--debug` shows the traceback).
 """
 
 from __future__ import annotations
@@ -21,6 +26,8 @@ import time
 
 import numpy as np
 from PIL import Image, ImageDraw
+
+from sinvig_jax import cli
 
 
 def draw_box(image: Image.Image, box: np.ndarray, label: str = "") -> Image.Image:
@@ -36,11 +43,29 @@ def draw_box(image: Image.Image, box: np.ndarray, label: str = "") -> Image.Imag
 
 
 class _Lines:
-    """Reads one line per turn from a terminal (input()) or a pipe (echoed so transcripts read well)."""
+    """Reads one line per turn from a terminal (input()) or a pipe (echoed so transcripts read well).
+
+    Piped lines are read as bytes and decoded as UTF-8 here, so a line that is not UTF-8 is a UserError
+    naming it rather than a decoding traceback; at a terminal the line is asked for again."""
 
     def __init__(self, stream=None):
         self.stream = stream or sys.stdin
         self.tty = self.stream.isatty()
+        self.lineno = 0
+
+    def _readline(self) -> str | None:
+        buffer = getattr(self.stream, "buffer", None)
+        raw = buffer.readline() if buffer is not None else self.stream.readline()
+        if not raw:
+            return None
+        self.lineno += 1
+        if isinstance(raw, str):
+            return raw
+        try:
+            return raw.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise cli.UserError(f"stdin line {self.lineno} is not UTF-8 text (byte {raw[e.start]:#04x} at "
+                                f"position {e.start}); chat reads UTF-8 lines (stdin)") from e
 
     def read(self, prompt: str) -> str | None:
         while True:
@@ -49,11 +74,14 @@ class _Lines:
                     line = input(prompt)
                 except EOFError:
                     return None
+                except UnicodeDecodeError:
+                    print("that line is not UTF-8 text: type it again", flush=True)
+                    continue
             else:
-                raw = self.stream.readline()
-                if not raw:
+                raw = self._readline()
+                if raw is None:
                     return None
-                line = raw.rstrip("\n")
+                line = raw.rstrip("\r\n")
                 print(prompt + line, flush=True)
             if line.strip():
                 return line.strip()
@@ -71,15 +99,18 @@ def main(argv=None) -> int:
     p.add_argument("--beam_size", type=int, default=None)
     p.add_argument("--stop_threshold", type=float, default=None, help="p(yes) needed to answer with a box")
     p.add_argument("--max_turns", type=int, default=None, help="questions before the agent must answer")
+    cli.add_debug_flag(p)
     a = p.parse_args(argv)
+    return cli.run(lambda: _chat(a), debug=a.debug)
 
+
+def _chat(a: argparse.Namespace) -> int:
     from sinvig_jax.agent import Agent, AgentInputError, prepare_image
 
     try:
         image = prepare_image(a.image)
     except AgentInputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise cli.UserError(f"{e} (--image {a.image})") from e
     t0 = time.perf_counter()
     agent = Agent.load(a.checkpoint, tokenizer_path=a.tokenizer, which=a.which, beam_size=a.beam_size,
                        stop_threshold=a.stop_threshold, max_turns=a.max_turns)
