@@ -21,7 +21,8 @@ Schema (serialised with msgpack, one Record per ArrayRecord entry):
   meta      dict       JSON-able extras (the tabletop scene graph, splits, style, polish variant...)
 
 Files are written atomically: records go to `<path>.tmp-<pid>` and are renamed onto `<path>` only
-after the writer is closed, so a crash never leaves a partial file under the final name.
+after the writer is closed, so a crash never leaves a partial file under the final name. The next write
+of `<path>` removes the temp files that killed writers of it left (`remove_stale_temps`).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import dataclasses
 import io
 import logging
 import os
+import re
 from collections.abc import Iterable, Iterator
 from typing import Any
 
@@ -199,12 +201,47 @@ def pick_variant(record: Record, rng: np.random.Generator) -> Record:
 # -- files -------------------------------------------------------------------------------------
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_stale_temps(path: str | os.PathLike) -> list[str]:
+    """Removes `<path>.tmp-<pid>` files left by writers of `path` that died (no such process) or by an
+    earlier process of this pid (this one has not started its write yet); returns the names removed.
+    Called by each atomic writer before it writes `path`; a live writer's temp file is kept."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    pattern = re.compile(re.escape(os.path.basename(path)) + r"\.tmp-(\d+)")
+    removed = []
+    try:
+        names = os.listdir(folder)
+    except FileNotFoundError:
+        return removed
+    for name in names:
+        m = pattern.fullmatch(name)
+        if m and (int(m.group(1)) == os.getpid() or not _pid_alive(int(m.group(1)))):
+            try:
+                os.remove(os.path.join(folder, name))
+            except FileNotFoundError:  # another writer removed it first
+                continue
+            removed.append(name)
+            log.info("removed %s, left by a writer that was killed", os.path.join(folder, name))
+    return removed
+
+
 def write_records(path: str | os.PathLike, records: Iterable[Record]) -> int:
     """Writes records to an ArrayRecord file atomically; returns the number written."""
     from array_record.python import array_record_module as ar
 
     path = os.fspath(path)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    remove_stale_temps(path)
     tmp = f"{path}.tmp-{os.getpid()}"
     writer = ar.ArrayRecordWriter(tmp, "group_size:1")
     n = 0
@@ -223,8 +260,21 @@ def write_records(path: str | os.PathLike, records: Iterable[Record]) -> int:
     return n
 
 
+class RecordFileError(ValueError):
+    """A record file that is not a complete ArrayRecord file (truncated, e.g. by a killed copy, or corrupt)."""
+
+
+def file_error(path: str, e: BaseException) -> RecordFileError:
+    """`e`, an ArrayRecord / Riegeli failure reading `path`, as one line naming the file."""
+    first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+    return RecordFileError(f"record file {path} is truncated or corrupt ({first}); regenerate or copy it again")
+
+
 class RecordReader:
-    """Random access to the records of one ArrayRecord file (what grain's data source wraps)."""
+    """Random access to the records of one ArrayRecord file (what grain's data source wraps).
+
+    A truncated or corrupt file raises RecordFileError naming it, at open (its index does not read) or at
+    the first record whose chunk does not."""
 
     def __init__(self, path: str | os.PathLike):
         from array_record.python import array_record_module as ar
@@ -235,13 +285,27 @@ class RecordReader:
                        if f.startswith(os.path.basename(self.path) + ".tmp-")]
             hint = f" (only an unfinished write {partial[0]!r} exists)" if partial else ""
             raise FileNotFoundError(f"no record file {self.path}{hint}")
-        self._reader = ar.ArrayRecordReader(self.path)
+        if os.path.isdir(self.path):
+            raise IsADirectoryError(f"record file {self.path} is a directory")
+        try:
+            self._reader = ar.ArrayRecordReader(self.path)
+        except (RuntimeError, ValueError, OSError) as e:
+            raise file_error(self.path, e) from e
+        if not self._reader.ok():  # a truncated file opens with 0 records and a failed status, which close raises
+            try:
+                self._reader.close()
+            except (RuntimeError, ValueError, OSError) as e:
+                raise file_error(self.path, e) from e
+            raise file_error(self.path, RuntimeError("its index (the footer) does not read"))
 
     def __len__(self) -> int:
         return self._reader.num_records()
 
     def raw(self, index: int) -> bytes:
-        return self._reader.read([index])[0]
+        try:
+            return self._reader.read([index])[0]
+        except (RuntimeError, ValueError, OSError) as e:
+            raise file_error(self.path, e) from e
 
     def __getitem__(self, index: int) -> Record:
         try:
@@ -291,6 +355,7 @@ def export_jsonl(records: Iterable[Record], out_dir: str | os.PathLike) -> int:
 
     out_dir = os.fspath(out_dir)
     os.makedirs(os.path.join(out_dir, "images"), exist_ok=True)
+    remove_stale_temps(os.path.join(out_dir, "records.jsonl"))
     tmp = os.path.join(out_dir, f"records.jsonl.tmp-{os.getpid()}")
     n = 0
     with open(tmp, "w") as f:

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from sinvig_jax import metrics, setup_cli_logging
+from sinvig_jax import cli, metrics, setup_cli_logging
 from sinvig_jax.checkpoint import WEIGHTS
 from sinvig_jax.evaluators import EVALUATORS, default_evals
 from sinvig_jax.evaluators.common import ROLE_NAMES, EvalData, Role, RoleAssignment, load_role
@@ -429,17 +429,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    cli.add_debug_flag(parser)
+    args = parser.parse_args(argv)
     setup_cli_logging()
-    try:
-        result = run(args, argv)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    with open(result["markdown_path"], encoding="utf-8") as f:
-        print(f.read())
-    print(f"wrote {args.out} and {result['markdown_path']}")
-    return 0
+
+    def main_() -> None:
+        result = run(args, [a for a in argv if a != "--debug"])
+        with open(result["markdown_path"], encoding="utf-8") as f:
+            print(f.read())
+        print(f"wrote {args.out} and {result['markdown_path']}")
+
+    return cli.run(main_, debug=args.debug)
 
 
 if __name__ == "__main__":

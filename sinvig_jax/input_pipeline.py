@@ -76,7 +76,11 @@ into a common one instead of costing a compile each.
 Invalid records (undecodable bytes or image, image size mismatch, box outside the image, empty
 request or turn) and unlabeled ones are skipped, logged with the record's name and counted;
 `TrainIterator.counters` holds {'examples', 'invalid', 'unlabeled', 'no_task'} ('no_task': a valid
-record none of whose enabled tasks applies, e.g. only questioner enabled and no turns).
+record none of whose enabled tasks applies, e.g. only questioner enabled and no turns). A source none of
+whose records gives an example is an error naming it (`NoValidRecordError`), raised once every record
+of it was read and skipped (or, where a process sees a shard of the source, after a bound of draws),
+instead of a run that skips forever without a batch. A truncated or corrupt source file is an error
+naming the file (records.RecordFileError).
 
 Checkpointing: `TrainIterator` is a `grain.DatasetIterator`; `get_state()` is a JSON-able dict
 (grain's own state plus the counters) and `set_state()` restores it, so resuming yields exactly the
@@ -92,7 +96,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import logging
 import os
 import re
@@ -103,12 +106,14 @@ from typing import Any
 
 import grain
 import numpy as np
-from PIL import Image
 
 from data_pipelines import records as rec_lib
-from data_pipelines.tabletop.semantics import answer_kind
+from data_pipelines.dialogue_meta import answer_kind
 from sinvig_jax import prompts
 from sinvig_jax import tokenizer as tk
+from sinvig_jax.constants import RELATION_RANKS
+from sinvig_jax.images import preprocess_image  # noqa: F401 (re-exported: its old home)
+from sinvig_jax.images import record_image as _record_image
 from sinvig_jax.prompts import Task
 
 log = logging.getLogger(__name__)
@@ -119,42 +124,6 @@ COUNTER_NAMES = ("examples", "invalid", "unlabeled", "no_task")
 _COUNTS_KEY = "_counts"  # per-batch rejection counts, popped by TrainIterator
 _REJECT_KEY = "_reject"
 _LOG_FIRST = 100  # log every rejection up to this many per process, then every 1000th
-
-
-# -- images --------------------------------------------------------------------------------------
-
-
-def _to_array(img: Image.Image, size: int) -> np.ndarray:
-    img.draft("RGB", (size, size))  # JPEG: decode at a reduced scale >= size (no-op otherwise)
-    if img.mode != "RGB":
-        img = img.convert("RGB")
-    if img.size != (size, size):
-        img = img.resize((size, size), Image.BILINEAR)
-    arr = np.asarray(img, np.float32)
-    arr *= 2.0 / 255.0
-    arr -= 1.0
-    return arr
-
-
-def preprocess_image(image: bytes | Image.Image, size: int) -> np.ndarray:
-    """PNG/JPEG bytes or a PIL image -> float32 [size, size, 3] in [-1, 1], warped to a square."""
-    if not isinstance(image, Image.Image):
-        image = Image.open(io.BytesIO(image))
-    return _to_array(image, size)
-
-
-def _record_image(record: rec_lib.Record, size: int, flipped: bool = False) -> np.ndarray:
-    try:
-        img = Image.open(io.BytesIO(record.image))
-        if img.size != (record.width, record.height):
-            raise rec_lib.InvalidRecordError(f"record {record.name}: image is {img.size[0]}x{img.size[1]} "
-                                             f"but record says {record.width}x{record.height}")
-        arr = _to_array(img, size)
-        return arr[:, ::-1] if flipped else arr  # a view: batching copies it into the batch array
-    except rec_lib.InvalidRecordError:
-        raise
-    except Exception as e:  # PIL raises many types for truncated / garbage bytes
-        raise rec_lib.InvalidRecordError(f"record {record.name}: image does not decode ({e})") from e
 
 
 # -- horizontal flips ----------------------------------------------------------------------------
@@ -319,7 +288,6 @@ def _make_example(record: rec_lib.Record, task: Task, k: int, image: np.ndarray,
 REGION_WORDS = 4  # word pieces kept per object in the region targets
 REGION_KEYS = ("region_words", "region_bins", "target_cell", "region_cands")  # batch fields with model.region_heads
 RELATION_KEYS = ("region_rank", "region_near")  # and with model.relation_head (`relation_targets`)
-RELATION_RANKS = 4  # ranks told apart by the relation head: 1st, 2nd, 3rd, 4th or later
 NEAR_WORDS = ("labels", "descriptions")  # what names a landmark in the near targets (config.data.near_words)
 # Tasks whose prompt singles out the target (by dialogue or by region): they get a target_cell.
 POINTER_TASKS = (Task.GUESSER, Task.ORACLE_ANSWER, Task.ORACLE_REQUEST)
@@ -662,7 +630,7 @@ class _ToExample:
     """(source_id, record_index, epoch) -> example dict, or a reject marker (grain map; pickles to workers)."""
 
     def __init__(self, names: Sequence[str], paths: Sequence[str], tok: tk.Tokenizer, config, seed: int):
-        self.names = list(names)
+        self.names, self.paths = list(names), list(paths)
         self.sources = [grain.sources.ArrayRecordDataSource([p]) for p in paths]
         self.tok, self.config, self.seed = tok, config, int(seed)
         unknown = set(_source_tasks(config)) - set(dict(config.data.mixture))  # weight 0 is known, off
@@ -679,19 +647,35 @@ class _ToExample:
         sid, idx, epoch = (int(v) for v in item)
         where = f"{self.names[sid]}.arrayrecord[{idx}]"
         try:
-            record = rec_lib.Record.from_bytes(self.sources[sid][idx])
+            raw = self.sources[sid][idx]
+        except (RuntimeError, OSError) as e:  # a chunk of the file does not read (Riegeli)
+            raise rec_lib.file_error(self.paths[sid], e) from e
+        reject = {"source_id": np.int32(sid), "record_index": np.int32(idx)}
+        try:
+            record = rec_lib.Record.from_bytes(raw)
             rng = np.random.default_rng((self.seed, self.keys[sid], epoch, idx))
             record = rec_lib.pick_variant(record, rng)  # a polished game: one of its rewrites per example
             ex = sample_example(record, self.tok, self.config, rng, self.weights[sid])
         except _Unlabeled as e:
-            return {_REJECT_KEY: "unlabeled", "msg": f"{where}: {e}"}
+            return {_REJECT_KEY: "unlabeled", "msg": f"{where}: {e}", **reject}
         except rec_lib.InvalidRecordError as e:
-            return {_REJECT_KEY: "invalid", "msg": f"{where}: {e}"}
+            return {_REJECT_KEY: "invalid", "msg": f"{where}: {e}", **reject}
         if ex is None:
-            return {_REJECT_KEY: "no_task", "msg": f"{where}: no enabled task applies to record {record.name}"}
+            return {_REJECT_KEY: "no_task", "msg": f"{where}: no enabled task applies to record {record.name}",
+                    **reject}
         ex["source_id"] = np.int32(sid)
         ex["record_index"] = np.int32(idx)
         return ex
+
+
+class NoValidRecordError(ValueError):
+    """A mixture source none of whose records gives a training example."""
+
+
+# Where a process (or grain worker) reads a shard of a source, it may not see every record of it soon:
+# a source is then given up on after this many draws of its size without one example. A source with one
+# good record in n survives this in all but about e**-NO_VALID_DRAWS of cases.
+NO_VALID_DRAWS = 32
 
 
 class _Counter:
@@ -699,21 +683,41 @@ class _Counter:
 
     Runs in the iterator's own thread (after `to_iter_dataset`), so the counts attached to a batch are
     exactly the records consumed to build it, and they survive `mp_prefetch` inside the batch.
+
+    Until a source gives its first example, it also notes which of its records were rejected: once every
+    one of them was (or NO_VALID_DRAWS times its size were drawn in vain), the source can never give a
+    batch, and `keep` raises NoValidRecordError naming it and the last reason, instead of skipping forever.
     """
 
-    def __init__(self):
+    def __init__(self, sources: Sequence[tuple[str, str, int]] = ()):
         self._pending = np.zeros(len(COUNTER_NAMES), np.int64)
         self._rejected = 0
+        self._sources = list(sources)  # (name, path, records) per source_id
+        self._unproven: dict[int, tuple[np.ndarray, list[int]]] = {
+            i: (np.zeros(n, bool), [0]) for i, (_, _, n) in enumerate(self._sources)}
 
     def keep(self, ex: dict[str, Any]) -> bool:
         kind = ex.get(_REJECT_KEY)
         if kind is None:
             self._pending[0] += 1
+            self._unproven.pop(int(ex.get("source_id", -1)), None)
             return True
         self._pending[COUNTER_NAMES.index(kind)] += 1
         self._rejected += 1
         if self._rejected <= _LOG_FIRST or self._rejected % 1000 == 0:
             log.warning("skipping %s record (%d skipped in this process): %s", kind, self._rejected, ex["msg"])
+        sid = int(ex.get("source_id", -1))
+        if sid in self._unproven:
+            seen, draws = self._unproven[sid]
+            seen[int(ex["record_index"])] = True
+            draws[0] += 1
+            if seen.all() or draws[0] >= NO_VALID_DRAWS * len(seen):
+                name, path, n = self._sources[sid]
+                how = "all" if seen.all() else f"{int(seen.sum())} read (of {draws[0]} draws)"
+                raise NoValidRecordError(
+                    f"mixture source {name!r} ({path}) has no valid record: {how} of its {n} records were "
+                    f"skipped, the last as {kind}: {ex['msg']}. Fix or regenerate the file, or set "
+                    f"data.mixture.{name}=0")
         return False
 
     def take(self) -> np.ndarray:
@@ -1024,7 +1028,7 @@ def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int |
                           [seed * 1_000_003 + _source_key(n) for n in names])
     ds = index[process_index::process_count].map(_ToExample(names, paths, tokenizer, config, seed))
     threads = int(config.data.get("read_threads", 2))
-    counter = _Counter()
+    counter = _Counter(list(zip(names, paths, lengths, strict=True)))
     it = (ds.to_iter_dataset(grain.ReadOptions(num_threads=threads, prefetch_buffer_size=max(16, 2 * batch)))
           .filter(counter.keep))
     buckets = length_buckets(config)

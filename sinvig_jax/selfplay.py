@@ -35,7 +35,6 @@ import glob
 import json
 import logging
 import os
-import sys
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -43,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from data_pipelines import records as rec_lib
+from sinvig_jax import cli
 
 log = logging.getLogger("sinvig_jax.selfplay")
 
@@ -137,6 +137,7 @@ def play_chunk(engine, captioner, pool: Sequence[rec_lib.Record], indices: Seque
 
 
 def _write_json(path: str, obj: Any) -> None:
+    rec_lib.remove_stale_temps(path)  # a killed run's temp file of it
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=1, sort_keys=True)
@@ -312,7 +313,7 @@ def run(args) -> dict[str, Any]:
     return summary
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sinvig_jax.selfplay", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="output directory (resumed when it holds this run)")
@@ -341,19 +342,23 @@ def main(argv=None) -> int:
     p.add_argument("--no_caption", action="store_true", help="do not caption the kept games' images")
     p.add_argument("--skip_invalid", action="store_true", help="skip (and count) pool records that do not validate")
     p.add_argument("--no_progress", action="store_true")
-    args = p.parse_args(argv)
+    cli.add_debug_flag(p)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
+
+    def main_() -> None:
         if args.merge:
             path, n = merge(args.out)
             summary = {**summarize_parts(args.out), "merged": {"path": path, "records": n}}
         else:
             summary = run(args)
-    except (SelfPlayError, rec_lib.InvalidRecordError, FileNotFoundError) as e:
-        print(f"selfplay: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(summary, indent=1, sort_keys=True))
-    return 0
+        print(json.dumps(summary, indent=1, sort_keys=True))
+
+    return cli.run(main_, debug=args.debug)
 
 
 if __name__ == "__main__":
