@@ -9,13 +9,15 @@ iscrowd, area, segmentation}]`, `categories: [{id, name, supercategory}]`.
 One Record per referring expression (sentence): request = `sent`, no turns, boxes = every annotation of
 the image (xywh -> xyxy, annotation order), target = the ref's annotation, labels = category names.
 
-SECURITY: `pickle.load` can run arbitrary code. Only convert a refs file you downloaded yourself from the
-official refer sources; this reader is for trusted local files.
+The refs file is read by a restricted unpickler (`load_refs`) that builds only plain containers,
+strings and numbers, so a file that would construct any other object (and so run code, as a plain
+`pickle.load` would) is refused with an error naming it.
 """
 
 from __future__ import annotations
 
 import collections
+import io
 import json
 import logging
 import os
@@ -28,14 +30,52 @@ from data_pipelines.records import Record
 log = logging.getLogger(__name__)
 
 
+class UnsafePickleError(ValueError):
+    """A pickle that asks for something other than plain containers, strings and numbers."""
+
+
+# What the refer toolkit's refs files hold; a pickle names these by module and name (Python 2's
+# `__builtin__` arrives as `builtins`, fixed up by the unpickler).
+_SAFE_BUILTINS = frozenset({"list", "dict", "tuple", "str", "int", "float", "bool"})
+
+
+class _PlainUnpickler(pickle.Unpickler):
+    """Builds lists, dicts, tuples, strings, numbers, booleans and None only: every global a pickle asks
+    for (the door to running code: os.system, eval, any class's reduce) is refused, naming the file."""
+
+    def __init__(self, data: bytes, path: str, **kw):
+        super().__init__(io.BytesIO(data), **kw)
+        self.path = path
+
+    def find_class(self, module: str, name: str):
+        if module == "builtins" and name in _SAFE_BUILTINS:
+            return getattr(__import__("builtins"), name)
+        raise UnsafePickleError(f"{self.path} asks to build {module}.{name}, which a refs file never holds: "
+                                "refused (only lists, dicts, tuples, strings and numbers are read)")
+
+    def persistent_load(self, pid):
+        raise UnsafePickleError(f"{self.path} holds a persistent reference, which a refs file never holds: refused")
+
+
 def load_refs(path: str | os.PathLike) -> list[dict]:
-    """Loads a TRUSTED refs(*).p pickle (written by Python 2; strings decode as latin-1 when needed)."""
+    """Loads a refs(*).p pickle (written by Python 2; strings decode as latin-1 when needed) with the
+    restricted unpickler: UnsafePickleError for one that would build anything but plain data, ValueError
+    naming the file for one that is not a pickle or not a list of refs."""
+    path = os.fspath(path)
     with open(path, "rb") as f:
         raw = f.read()
     try:
-        return pickle.loads(raw)
-    except UnicodeDecodeError:
-        return pickle.loads(raw, encoding="latin1")
+        try:
+            refs = _PlainUnpickler(raw, path).load()
+        except UnicodeDecodeError:
+            refs = _PlainUnpickler(raw, path, encoding="latin1").load()
+    except UnsafePickleError:
+        raise
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, IndexError, KeyError, AttributeError) as e:
+        raise ValueError(f"{path} is not a readable refs pickle ({type(e).__name__}: {e})") from e
+    if not isinstance(refs, list) or not all(isinstance(r, dict) for r in refs):
+        raise ValueError(f"{path} holds a {type(refs).__name__}, not the list of ref dicts of the refer toolkit")
+    return refs
 
 
 def read_refcoco(refs_path: str | os.PathLike, image_root: str | os.PathLike | None, *,

@@ -379,6 +379,7 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
             raise WorldMismatchError(f"{out_dir} was generated with another WorldConfig ({changes}), {fix}, keep "
                                      "the old values, or use another --out")
         stats["config"].update({k: old_cfg[k] for k in kept_sizes if k in old_cfg})
+    _forget_splits(out_dir, splits, old)
     corpus: list[str] = []
     split_words: dict[str, list[str]] = {}
     t_start = time.time()
@@ -418,7 +419,6 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
         if pool:
             pool.close()
             pool.join()
-    stats_path = os.path.join(out_dir, "stats.json")
     if "train" in splits:
         with open(os.path.join(out_dir, "corpus.txt.tmp"), "w") as f:
             f.writelines(line.lower() + "\n" for line in corpus)
@@ -443,10 +443,32 @@ def write_dataset(out_dir: str | os.PathLike, cfg: WorldConfig, splits=SPLITS, *
         "categories": list(vocab.CATEGORY_NAMES),
         "colours": list(vocab.COLOUR_NAMES),
     })
-    with open(stats_path + ".tmp", "w") as f:
-        json.dump(stats, f, indent=1)
-    os.replace(stats_path + ".tmp", stats_path)
+    _write_stats(out_dir, stats)
     return stats
+
+
+def _write_stats(out_dir: str, stats: dict) -> None:
+    path = os.path.join(out_dir, "stats.json")
+    with open(path + ".tmp", "w") as f:
+        json.dump(stats, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(path + ".tmp", path)
+
+
+def _forget_splits(out_dir: str, splits, old: dict | None) -> None:
+    """Before any split is written: stats.json stops vouching for the splits about to be rewritten (and
+    for the corpus and twins, with train), so a write killed midway leaves a world whose stats.json does
+    not describe files from another run: `stale_splits` then names those splits again. Rewriting every
+    split removes stats.json (the new one is written at the end)."""
+    path = os.path.join(out_dir, "stats.json")
+    if old is None:
+        if os.path.exists(path):
+            os.remove(path)
+        return
+    kept = {**old, "splits": {k: v for k, v in old.get("splits", {}).items() if k not in splits},
+            "split_words": {k: v for k, v in old.get("split_words", {}).items() if k not in splits}}
+    _write_stats(out_dir, kept)
 
 
 def _write_twins(out_dir: str, cfg: WorldConfig) -> dict:
