@@ -35,14 +35,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-# Mirrors the fixed ids of `sinvig_jax.tokenizer` (docs/DESIGN.md); kept as plain defaults here so
-# decoding depends on nothing but JAX.
-PAD_ID = 0
-BOS_ID = 1
-EOS_ID = 2
-BIN_OFFSET = 4
-NUM_BINS = 1000
-BOX_LEN = 4  # a box is four location tokens
+from sinvig_jax.constants import BIN_OFFSET, BOS_ID, BOX_LEN, EOS_ID, NUM_BINS, PAD_ID
 
 # Finite, so a fully masked row never turns into NaNs; logits are clamped to it after masking.
 NEG_INF = -1.0e9

@@ -95,7 +95,6 @@ handler: `ocp.args.Composite(..., data=grain.checkpoint.CheckpointSave(it))` to 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import logging
 import os
 import re
@@ -112,6 +111,7 @@ from data_pipelines.dialogue_meta import answer_kind
 from sinvig_jax import prompts
 from sinvig_jax import tokenizer as tk
 from sinvig_jax.constants import RELATION_RANKS
+from sinvig_jax.fingerprint import FINGERPRINT_BLOCK, FINGERPRINT_BLOCKS, file_fingerprint  # noqa: F401 (re-exported)
 from sinvig_jax.images import preprocess_image  # noqa: F401 (re-exported: its old home)
 from sinvig_jax.images import record_image as _record_image
 from sinvig_jax.prompts import Task
@@ -922,32 +922,10 @@ def _describe(entry: Mapping[str, Any] | None, other: Mapping[str, Any] | None =
     return out
 
 
-FINGERPRINT_BLOCK = 1 << 16  # bytes per sampled block
-FINGERPRINT_BLOCKS = 32  # blocks: the first, the last and evenly spaced ones between
-
-
 def file_entry(path: str, records: int) -> dict[str, Any]:
     """What a `TrainIterator` state records of one source file: its record count, size and
     `file_fingerprint`."""
     return {"records": int(records), "bytes": os.path.getsize(path), "sample_sha256": file_fingerprint(path)}
-
-
-def file_fingerprint(path: str) -> str:
-    """sha256 (hex) of the file's size and of FINGERPRINT_BLOCKS blocks of FINGERPRINT_BLOCK bytes
-    spread over it, first and last included (the whole file when it is that small): 2 MiB read per
-    file at any size, so a regenerated split of the same size but other records is told apart from a
-    byte-identical rewrite without hashing gigabytes at every start."""
-    size = os.path.getsize(path)
-    h = hashlib.sha256(str(size).encode())
-    with open(path, "rb") as f:
-        if size <= FINGERPRINT_BLOCK * FINGERPRINT_BLOCKS:
-            h.update(f.read())
-        else:
-            last = size - FINGERPRINT_BLOCK
-            for i in range(FINGERPRINT_BLOCKS):
-                f.seek(last * i // (FINGERPRINT_BLOCKS - 1))
-                h.update(f.read(FINGERPRINT_BLOCK))
-    return h.hexdigest()
 
 
 def _process(process_index: int | None, process_count: int | None) -> tuple[int, int]:

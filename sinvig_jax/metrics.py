@@ -7,7 +7,7 @@ Four families, all pure functions over host data (numpy / Python), so evaluators
   additionally needs the Stanford CoreNLP 3.6.0 jars, and is reported as unavailable (with the
   reason) when they are missing -- never as a made-up number.
 * Multi-choice retrieval: R@1, R@5, mean rank of the true utterance among VisDial-style candidates.
-* Grounding (MT-VG / IVG): box IoU and success = IoU > 0.5.
+* Grounding (MT-VG / IVG): box IoU and success = IoU > 0.5 (`sinvig_jax.boxes`, re-exported here).
 * Aggregation: success rates and the paper-style markdown benchmark table.
 """
 
@@ -27,6 +27,8 @@ from collections.abc import Hashable, Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
+
+from sinvig_jax.boxes import box_iou, grounding_success, mean_iou  # noqa: F401 (grounding: re-exported)
 
 # --------------------------------------------------------------------------------------------------
 # Text metrics (pycocoevalcap).
@@ -475,46 +477,6 @@ def length_normalised_logprob(token_logprobs: Any, mask: Any) -> Any:
     total = xp.where(mask, token_logprobs, 0.0).sum(axis=-1)
     count = mask.sum(axis=-1)
     return xp.where(count > 0, total / xp.maximum(count, 1), -xp.inf)
-
-
-# --------------------------------------------------------------------------------------------------
-# Grounding.
-# --------------------------------------------------------------------------------------------------
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Intersection over union of xyxy boxes, broadcast over leading dims: [..., 4] x [..., 4] -> [...].
-
-    Degenerate cases are 0, never NaN: disjoint or edge-touching boxes, zero-area (or inverted,
-    x2 < x1) boxes, and boxes with a non-finite coordinate (e.g. a prediction that failed to parse).
-    """
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    if a.shape[-1:] != (4,) or b.shape[-1:] != (4,):
-        raise ValueError(f"boxes must have a last dim of 4 (x1, y1, x2, y2), got {a.shape} and {b.shape}")
-
-    def area(box):
-        return np.clip(box[..., 2] - box[..., 0], 0, None) * np.clip(box[..., 3] - box[..., 1], 0, None)
-
-    with np.errstate(invalid="ignore"):
-        inter_w = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
-        inter_h = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
-        inter = inter_w * inter_h
-        union = area(a) + area(b) - inter
-        iou = np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
-    return np.where(np.isfinite(iou), iou, 0.0)
-
-
-def grounding_success(pred: np.ndarray, target: np.ndarray, threshold: float = 0.5) -> np.ndarray:
-    """Guesser success per box: IoU strictly greater than `threshold` (InViG: 0.5)."""
-    return box_iou(pred, target) > threshold
-
-
-def mean_iou(pred: np.ndarray, target: np.ndarray) -> float:
-    """Mean IoU over all boxes (failed / non-finite predictions count as 0)."""
-    iou = box_iou(pred, target)
-    if iou.size == 0:
-        raise ValueError("no boxes")
-    return float(np.mean(iou))
 
 
 # --------------------------------------------------------------------------------------------------

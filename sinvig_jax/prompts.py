@@ -27,36 +27,15 @@ never cut. The encoder sequence is `<s> header utterances... closing region </s>
 from __future__ import annotations
 
 import dataclasses
-import enum
 from collections.abc import Sequence
 
 import numpy as np
 
 from sinvig_jax import tokenizer as tk
+from sinvig_jax.tasks import AGENT, HUMAN, INSTRUCTIONS, Task, template_sentences  # noqa: F401 (re-exported)
 
-
-class Task(enum.StrEnum):
-    QUESTIONER = "questioner"
-    GUESSER = "guesser"
-    ORACLE_ANSWER = "oracle_answer"
-    ORACLE_REQUEST = "oracle_request"
-    CAPTION = "caption"
-    STOP = "stop"
-    DETECTION = "detection"  # OFA's detection pre-training task: every object's label and box
-
-
-INSTRUCTIONS = {
-    Task.QUESTIONER: "be helpful, and ask for clarification if unsure.",
-    Task.GUESSER: "be helpful, and output bounding box only.",
-    Task.ORACLE_ANSWER: "be helpful, and answer questions.",
-    Task.ORACLE_REQUEST: "be helpful, and answer questions.",
-    Task.CAPTION: "what do you see?",
-    Task.STOP: "is it clear?",
-    Task.DETECTION: "what are the objects in the image?",
-}
 NO_CONTEXT_TASKS = (Task.CAPTION, Task.DETECTION)  # image only: no #context line
 ORACLE_TASKS = (Task.ORACLE_ANSWER, Task.ORACLE_REQUEST)
-HUMAN, AGENT = "human", "agent"
 
 
 class PromptError(ValueError):
@@ -198,13 +177,6 @@ def encode_target(tok: tk.Tokenizer, task: Task | str, target, max_len: int) -> 
         raise PromptError(f"max_dec_len {max_len} is too short for a {task.value} target")
     body = body[: max_len - 2]  # an overlong utterance is cut, but always ends with EOS
     return np.asarray([tk.BOS_ID] + body + [tk.EOS_ID], np.int32)
-
-
-def template_sentences(repeat: int = 20) -> list[str]:
-    """Prompt scaffolding added to every tokenizer corpus, so headers are a few pieces, never <unk>."""
-    lines = [f"#instruction: {i}" for i in INSTRUCTIONS.values()]
-    lines += ['#context: "human: agent: "', "#region:", "human: yes agent: no", "yes", "no"]
-    return lines * repeat
 
 
 def stop_target(num_turns: int, total_turns: int) -> str:

@@ -245,7 +245,7 @@ def load_roles(args) -> tuple[dict[str, Any], dict[str, str]]:
 def run(args) -> dict[str, Any]:
     from tqdm import tqdm
 
-    from sinvig_jax.input_pipeline import file_fingerprint
+    from sinvig_jax.fingerprint import file_fingerprint
     from sinvig_jax.metric_writers import MetricWriter
     from sinvig_jax.selfplay_engine import SelfPlayEngine
 

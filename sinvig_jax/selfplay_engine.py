@@ -40,8 +40,8 @@ import numpy as np
 
 from sinvig_jax import tokenizer as tk
 from sinvig_jax.agent import EMPTY_UTTERANCE, Agent, AgentInputError, ImageLike, PreparedImage, prepare_image
+from sinvig_jax.boxes import box_iou
 from sinvig_jax.inference import ImageFeatures
-from sinvig_jax.metrics import box_iou
 
 AnswerFn = Callable[[list[int], list[str]], Sequence[str]]
 SUCCESS_IOU = 0.5  # InViG success: IoU strictly above 0.5 (also the self-evolution keep rule)

@@ -7,13 +7,8 @@ Id layout (the same for every model trained with `train_tokenizer`):
 The bins are SentencePiece user-defined symbols, so they sit at fixed ids whatever the text vocabulary,
 and the text "<bin_17>" encodes to exactly that token.
 
-Boxes <-> tokens (REFERENCE.md): a pixel xyxy box is divided by the ORIGINAL image size (w, h, w, h),
-clipped to [0.001, 0.999] and each coordinate becomes bin round(v * 999), order x0 y0 x1 y1. The inverse
-is v = bin / 999 (TiO divided by 1000; we decode with the exact inverse of what we encode).
-
-Clip policy for boxes: coordinates may lie up to `tolerance` pixels (default 1) outside the image
-(annotation rounding) and are clipped; anything further out, non-finite values and degenerate boxes
-(x1 <= x0 or y1 <= y0) raise `BoxError`.
+Boxes <-> bins (the grid, `check_box`, `BoxError`) live in `sinvig_jax.boxes` and the ids in
+`sinvig_jax.constants`; both are re-exported here, where most callers look for them.
 """
 
 from __future__ import annotations
@@ -25,67 +20,25 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-PAD_ID, BOS_ID, EOS_ID, UNK_ID = 0, 1, 2, 3
-BIN_OFFSET = 4
-NUM_BINS = 1000
-FIRST_TEXT_ID = BIN_OFFSET + NUM_BINS
-BIN_TOKENS = tuple(f"<bin_{i}>" for i in range(NUM_BINS))
-_LO, _HI = 0.001, 0.999
+from sinvig_jax.boxes import BoxError, bins_to_box, box_to_bins, boxes_to_bins, check_box
+from sinvig_jax.constants import (
+    BIN_OFFSET,
+    BIN_TOKENS,
+    BOS_ID,
+    BOX_LEN,
+    EOS_ID,
+    FIRST_TEXT_ID,
+    NUM_BINS,
+    PAD_ID,
+    UNK_ID,
+)
+from sinvig_jax.tasks import template_sentences  # the prompt scaffolding must tokenize well
 
-
-class BoxError(ValueError):
-    """A box that cannot be turned into location tokens."""
-
-
-def check_box(box: Sequence[float], width: float, height: float, *, tolerance: float = 1.0) -> np.ndarray:
-    """Returns the box as float64 clipped to the image, or raises BoxError saying what is wrong."""
-    b = np.asarray(box, np.float64)
-    if b.shape != (4,):
-        raise BoxError(f"box must have 4 coordinates x0 y0 x1 y1, got shape {b.shape}")
-    if not (np.isfinite(width) and np.isfinite(height)) or width <= 0 or height <= 0:
-        raise BoxError(f"invalid image size {width}x{height}")
-    if not np.all(np.isfinite(b)):
-        raise BoxError(f"box {b.tolist()} has non-finite coordinates")
-    x0, y0, x1, y1 = b
-    if x1 <= x0 or y1 <= y0:
-        raise BoxError(f"degenerate box {b.tolist()}: needs x1 > x0 and y1 > y0")
-    if x0 < -tolerance or y0 < -tolerance or x1 > width + tolerance or y1 > height + tolerance:
-        raise BoxError(f"box {b.tolist()} lies outside the {width:g}x{height:g} image")
-    return np.clip(b, 0.0, [width, height, width, height])
-
-
-def box_to_bins(box: Sequence[float], width: float, height: float, *, tolerance: float = 1.0) -> np.ndarray:
-    """Pixel xyxy box of a `width` x `height` image -> int32[4] bin indices in [0, 999]."""
-    b = np.asarray(box, np.float64)
-    if b.shape != (4,):
-        raise BoxError(f"box must have 4 coordinates x0 y0 x1 y1, got shape {b.shape}")
-    return boxes_to_bins(b[None], width, height, tolerance=tolerance)[0]
-
-
-def boxes_to_bins(boxes: Sequence[Sequence[float]] | np.ndarray, width: float, height: float, *,
-                  tolerance: float = 1.0) -> np.ndarray:
-    """Pixel xyxy boxes float [N, 4] of a `width` x `height` image -> int32 [N, 4] bin indices in
-    [0, 999], all at once; a bad row raises the BoxError `check_box` gives it (the first such row)."""
-    b = np.asarray(boxes, np.float64).reshape(-1, 4)
-    if not (np.isfinite(width) and np.isfinite(height)) or width <= 0 or height <= 0:
-        raise BoxError(f"invalid image size {width}x{height}")
-    with np.errstate(invalid="ignore"):
-        ok = (np.isfinite(b).all(-1) & (b[:, 2] > b[:, 0]) & (b[:, 3] > b[:, 1])
-              & (b[:, :2] >= -tolerance).all(-1) & (b[:, 2] <= width + tolerance) & (b[:, 3] <= height + tolerance))
-    if not ok.all():
-        check_box(b[int(np.argmin(ok))], width, height, tolerance=tolerance)  # raises, naming the problem
-    scale = np.array([width, height, width, height])
-    v = np.clip(np.clip(b, 0.0, scale) / scale, _LO, _HI)
-    return np.round(v * (NUM_BINS - 1)).astype(np.int32)
-
-
-def bins_to_box(bins: Sequence[int], width: float, height: float) -> np.ndarray:
-    """Exact inverse of `box_to_bins` up to quantisation: int[4] bins -> float32 pixel xyxy box."""
-    q = np.asarray(bins)
-    if q.shape[-1] != 4 or np.any(q < 0) or np.any(q >= NUM_BINS):
-        raise BoxError(f"bins {np.asarray(bins).tolist()} are not 4 values in [0, {NUM_BINS})")
-    scale = np.array([width, height, width, height], np.float64)
-    return (q / (NUM_BINS - 1) * scale).astype(np.float32)
+__all__ = [
+    "BIN_OFFSET", "BIN_TOKENS", "BOS_ID", "BOX_LEN", "EOS_ID", "FIRST_TEXT_ID", "NUM_BINS", "PAD_ID", "UNK_ID",
+    "BoxError", "Tokenizer", "bins_text", "bins_to_box", "box_to_bins", "box_to_token_ids", "boxes_to_bins",
+    "check_box", "is_bin_id", "token_ids_to_box",
+]
 
 
 def box_to_token_ids(box: Sequence[float], width: float, height: float, **kw) -> list[int]:
@@ -139,8 +92,6 @@ class Tokenizer:
               model_type: str = "bpe", character_coverage: float = 1.0) -> Tokenizer:
         """Trains a text model on `sentences` and writes it atomically to `out_path`."""
         import sentencepiece as spm
-
-        from sinvig_jax.prompts import template_sentences  # the prompt scaffolding must tokenize well
 
         if vocab_size <= FIRST_TEXT_ID + 16:
             raise ValueError(f"vocab_size {vocab_size} leaves no room for text after {FIRST_TEXT_ID} fixed ids")

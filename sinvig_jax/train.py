@@ -33,8 +33,10 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from sinvig_jax import checkpoint as ckpt_lib
-from sinvig_jax import cli, config_lib, optim, prompts, setup_cli_logging
+from sinvig_jax import cli, config_lib, optim, setup_cli_logging
+from sinvig_jax.compile_cache import enable_compile_cache
 from sinvig_jax.input_pipeline import REGION_KEYS, RELATION_KEYS, TASKS  # task_id in batches indexes TASKS
+from sinvig_jax.loading import resolve_turn_markers
 from sinvig_jax.metric_writers import MetricWriter
 from sinvig_jax.models import build_model
 from sinvig_jax.models.sharding import param_partition_specs
@@ -506,7 +508,7 @@ def make_eval_step(model):
 
 def evaluate_val(variables, eval_step, grounder, val_batches, tok_batches) -> dict[str, float]:
     """Val metrics: token accuracy per task (teacher forcing) and Guesser success rate (IoU > 0.5)."""
-    from sinvig_jax.metrics import box_iou
+    from sinvig_jax.boxes import box_iou
 
     out: dict[str, float] = {}
     corr = np.zeros(len(TASKS))
@@ -568,21 +570,6 @@ def check_resumable(saved: dict[str, Any], config: ml_collections.ConfigDict, wo
                          f"from its weights where the shapes fit)")
 
 
-def enable_compile_cache(path: str) -> str:
-    """Turns on JAX's persistent compilation cache in `path` (train.compile_cache), unless the process
-    already has one (JAX_COMPILATION_CACHE_DIR or jax.config): a resumed run, the next self-evolution
-    round or a sweep's next arm loads the train and eval programs it compiled before instead of
-    compiling them again (~25 s each per batch shape at tabletop_tiny). Returns the directory in use."""
-    current = jax.config.jax_compilation_cache_dir
-    if current:
-        return current
-    path = os.path.expanduser(path)
-    os.makedirs(path, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    return path
-
-
 # train.time_budget_s: the costs assumed for an eval and a checkpoint until the run has measured one
 BUDGET_EVAL_GUESS_S = 30.0
 BUDGET_CKPT_GUESS_S = 5.0
@@ -622,27 +609,6 @@ def budget_total_steps(step: int, elapsed_s: float, budget_s: float, step_s: flo
         mid = (lo + hi + 1) // 2
         lo, hi = (mid, hi) if fits(mid) else (lo, mid - 1)
     return lo
-
-
-def resolve_turn_markers(config: ml_collections.ConfigDict, tokenizer: Any) -> None:
-    """With model.turn_embed, reply_embed or question_embed, fills model.turn_markers (and with
-    model.reply_words model.context_close) from the tokenizer (saved with the checkpoint's config, so
-    agents and evaluation rebuild the same model), or checks the ones given against it."""
-    from sinvig_jax.models.encdec import needs_turn_markers
-
-    if not needs_turn_markers(config.model):
-        return
-
-    def fill_or_check(key: str, ids: tuple, is_not: str) -> None:  # ids: (nested) tuples of token ids
-        given, want = (json.loads(json.dumps(x)) for x in (list(config.model.get(key, ())), ids))
-        if not given:
-            config.model[key] = ids
-        elif given != want:
-            raise ValueError(f"model.{key} {given} {is_not} {want} ({config.tokenizer.path})")
-
-    fill_or_check("turn_markers", prompts.speaker_markers(tokenizer), "are not this tokenizer's speaker markers")
-    if config.model.get("reply_words", False):
-        fill_or_check("context_close", prompts.context_close(tokenizer), "is not this tokenizer's closing quote")
 
 
 def intervals(config: ml_collections.ConfigDict) -> tuple[int, int]:

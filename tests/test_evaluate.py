@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from configs import common
+from data_pipelines.tabletop import evaluators as tabletop_eval
 from sinvig_jax import evaluate as ev
 from sinvig_jax import metrics, prompts
 from sinvig_jax.evaluators import common as ecommon
@@ -307,9 +308,9 @@ def test_summarize_boxes_splits_finding_objects_from_choosing_the_target(world):
     m = {"dialogue": [{"question": {"kind": "yn"}, "answer": {"polarity": "no"}, "after": [1, 2, 3]},
                       {"question": {"kind": "open"}, "answer": {"polarity": None}, "after": [1, 2]},
                       {"question": {"kind": "yn"}, "answer": {"polarity": "yes"}, "after": [1]}]}
-    assert [grounding.excluding_turn(m, o) for o in (4, 3, 2, 1)] == ["no", "open", "yes", "none"]
-    assert grounding.excluding_turn({"dialogue": [{"topic": "colour"}]}, 2) == "unknown"
-    assert grounding.excluding_turn({"candidates0": [1, 2]}, 2) == "none"  # meta without turns
+    assert [tabletop_eval.excluding_turn(m, o) for o in (4, 3, 2, 1)] == ["no", "open", "yes", "none"]
+    assert tabletop_eval.excluding_turn({"dialogue": [{"topic": "colour"}]}, 2) == "unknown"
+    assert tabletop_eval.excluding_turn({"candidates0": [1, 2]}, 2) == "none"  # meta without turns
     plain = ecommon.EvalData([dataclasses.replace(recs[0], meta={})], split="test")
     assert grounding.wrong_objects(grounding.hit_objects(pred[:1], plain), plain) is None
 
@@ -331,12 +332,12 @@ def test_clue_breakdown_groups_by_candidates_mode_deciding_turn_and_held_out_par
     assert b["deciding_clue"]["request"]["target_given_object"] == pytest.approx(hit[on].mean())
     # a turn that leaves one candidate names the clue
     m = {"candidates0": [1, 2, 3], "dialogue": [{"topic": "colour", "n_after": 2}, {"topic": "order", "n_after": 1}]}
-    assert grounding.deciding_clue(m) == "order"
-    assert grounding.deciding_clue({**m, "dialogue": m["dialogue"][:1]}) == "unresolved"
+    assert tabletop_eval.deciding_clue(m) == "order"
+    assert tabletop_eval.deciding_clue({**m, "dialogue": m["dialogue"][:1]}) == "unresolved"
     # held-out parts: the formal style and a held-out (colour, category) target, alone or together
     formal = np.asarray([bool(m["heldout_style"]) for m in metas])
     assert sum(g["n"] for k, g in b["held_out"].items() if "style" in k) == formal.sum()
-    assert [grounding.held_out({"heldout_style": s, "heldout_combo": c}) for s, c in
+    assert [tabletop_eval.held_out({"heldout_style": s, "heldout_combo": c}) for s, c in
             ((False, False), (True, False), (False, True), (True, True))] == ["none", "style", "combo", "style+combo"]
     # records without tabletop metadata get no breakdown
     plain = ecommon.EvalData([dataclasses.replace(data.records[0], meta={})], split="test")

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from data_pipelines.dialogue_meta import answer_kind  # noqa: F401 (re-exported: the world writes that meta)
 from data_pipelines.tabletop import vocab
 from data_pipelines.tabletop.scene import Scene
 
@@ -99,15 +100,6 @@ class Answer:
 
     def to_json(self) -> dict:
         return {"polarity": self.polarity, "attr": self.attr, "value": self.value}
-
-
-def answer_kind(turn: dict) -> str:
-    """A meta dialogue turn's answer (`Turn.to_json()`, a record's `meta.dialogue[i]`): 'yes' / 'no' to
-    a yes/no question (`question.kind` 'yn', `answer.polarity`), else 'open' (an answer naming a value)."""
-    q, a = turn.get("question") or {}, turn.get("answer") or {}
-    if q.get("kind") == "yn" and a.get("polarity") in ("yes", "no"):
-        return str(a["polarity"])
-    return "open"
 
 
 # -- geometry ------------------------------------------------------------------------------------

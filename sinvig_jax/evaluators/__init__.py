@@ -11,6 +11,11 @@
 | hri         | HRI bench: scripted users of several styles, per subset / style       | games           |
 """
 
+
+class SectionUnavailable(RuntimeError):
+    """An evaluator that does not apply here (e.g. no scene graphs for a scripted user)."""
+
+
 EVALUATORS = ("mt_vqg", "mt_vqa", "mt_vg", "baselines", "ivg", "ivg_user", "hri")
 DEFAULT_EVALS = {
     "hri": ("mt_vg", "baselines", "ivg", "hri"),

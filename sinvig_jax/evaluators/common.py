@@ -24,7 +24,7 @@ import numpy as np
 from data_pipelines import records as rec_lib
 from sinvig_jax import prompts
 from sinvig_jax import tokenizer as tk
-from sinvig_jax.input_pipeline import preprocess_image
+from sinvig_jax.images import preprocess_image
 from sinvig_jax.prompts import Task
 
 log = logging.getLogger(__name__)
@@ -78,46 +78,26 @@ def _role_model(config: ml_collections.ConfigDict, tok: tk.Tokenizer):
     return shared_role_model(config.model, tok)
 
 
-def resolve_tokenizer_path(config: ml_collections.ConfigDict, *, override: str | None = None,
-                           data_dir: str | None = None) -> str:
-    """The tokenizer of a checkpoint: `override`, else config.tokenizer.path, else DATA/tokenizer.model.
-
-    The config's path is usually relative to the repository root (where training ran); when it does
-    not exist from here, the data directory's tokenizer.model is the one the world ships with.
-    """
-    if override:
-        return override
-    path = str(config.tokenizer.get("path", ""))
-    if path and os.path.isfile(path):
-        return path
-    if data_dir and os.path.isfile(os.path.join(data_dir, "tokenizer.model")):
-        return os.path.join(data_dir, "tokenizer.model")
-    raise FileNotFoundError(f"tokenizer {path!r} of the checkpoint not found; pass --tokenizer PATH")
-
-
 _LOADED: dict[tuple[str, str, str], Role] = {}
 
 
 def load_role(path: str, *, name: str | None = None, tokenizer_path: str | None = None,
               data_dir: str | None = None, which: str = "latest", weights: str = "auto") -> Role:
-    """A checkpoint workdir -> Role (each workdir is restored once per process). `weights`:
+    """A checkpoint workdir -> Role (each workdir is restored once per process), by the loader the agent
+    and self-play use (`sinvig_jax.loading.load`: config, weights and tokenizer by one rule). `weights`:
     checkpoint.load_for_inference's (the moving average of the parameters where the run kept one)."""
-    from sinvig_jax.checkpoint import load_for_inference
+    from sinvig_jax import loading
 
     key = (os.path.abspath(path), which, weights)
     if key not in _LOADED:
         import jax
         import jax.numpy as jnp
 
-        config, variables, step = load_for_inference(path, which=which, weights=weights)
-        variables = jax.tree.map(jnp.asarray, variables)  # on the device once, not per call
-        tok = tk.Tokenizer.load(resolve_tokenizer_path(config, override=tokenizer_path, data_dir=data_dir))
-        if tok.vocab_size > int(config.model.vocab_size):
-            raise ValueError(f"tokenizer has {tok.vocab_size} ids but {path}'s model.vocab_size is "
-                             f"{config.model.vocab_size}: wrong --tokenizer?")
+        loaded = loading.load(path, tokenizer_path=tokenizer_path, data_dir=data_dir, which=which, weights=weights)
+        variables = jax.tree.map(jnp.asarray, loaded.variables)  # on the device once, not per call
         _LOADED[key] = Role(name=name or os.path.basename(os.path.normpath(path)), path=os.path.normpath(path),
-                            config=config, variables=variables, step=int(step), tokenizer=tok,
-                            model=_role_model(config, tok))
+                            config=loaded.config, variables=variables, step=loaded.step, tokenizer=loaded.tokenizer,
+                            model=_role_model(loaded.config, loaded.tokenizer))
     role = _LOADED[key]
     if name and name != role.name:
         role = dataclasses.replace(role, name=name)

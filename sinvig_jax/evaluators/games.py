@@ -9,7 +9,8 @@ box; success = IoU > 0.5 with the record's target.
 * ivg: the model's own Oracle (given the target region) answers.
 * ivg_user: the tabletop world's scripted user (`SimulatedUser.from_record`: the record's scene
   graph, target, request and style) answers; it says it does not understand questions outside its
-  grammar. Needs tabletop records (scene graph in meta).
+  grammar. Needs tabletop records (scene graph in meta). The users, their styles and the HRI subsets
+  are the world's own (`data_pipelines/tabletop/evaluators.py`, reached by name: `worlds`).
 * hri: the `hri` split, every game once per simulated-user style (default all styles, incl. the
   held-out 'formal'); the request is the record's fixed one, the style shapes the answers. Success per
   subset (meta.hri_subset) x style.
@@ -28,12 +29,8 @@ from typing import Any
 import numpy as np
 
 from sinvig_jax import metrics
+from sinvig_jax.evaluators import SectionUnavailable, worlds  # SectionUnavailable: re-exported, its old home
 from sinvig_jax.evaluators.common import EvalData, Role, RoleAssignment
-
-
-class SectionUnavailable(RuntimeError):
-    """An evaluator that does not apply here (e.g. no scene graphs for a scripted user)."""
-
 
 _AGENTS: dict[tuple, Any] = {}
 
@@ -62,19 +59,9 @@ def make_engine(roles: RoleAssignment, settings):
 
 
 def _users(data: EvalData, styles: list[str | None], seed: int) -> list[Any]:
-    """One SimulatedUser per (style, record), style-major; None = the record's own style."""
-    from data_pipelines.tabletop import STYLES, SimulatedUser
-
-    missing = [r.name for r in data.records if not (isinstance(r.meta, dict) and r.meta.get("scene"))]
-    if missing:
-        raise SectionUnavailable(f"the scripted user needs tabletop records with a scene graph in meta; "
-                                 f"{len(missing)} of {len(data)} have none (e.g. {missing[0]})")
-    users = []
-    for s in styles:
-        k = STYLES.index(s) + 1 if s else 0
-        users += [SimulatedUser.from_record(r, rng=np.random.default_rng([seed, k, i]), style=s)
-                  for i, r in enumerate(data.records)]
-    return users
+    """One scripted user per (style, record), style-major; None = the record's own style (the records'
+    world's `scripted_users`, `worlds.user_world`)."""
+    return worlds.user_world(data.records).scripted_users(data.records, styles, seed)
 
 
 def _log_entry(data: EvalData, i: int, res: Any, *, answerer: str, style: str | None, user=None) -> dict[str, Any]:
@@ -98,10 +85,7 @@ def _log_entry(data: EvalData, i: int, res: Any, *, answerer: str, style: str | 
     if isinstance(r.meta, dict) and r.meta.get("candidates0") and res.request_from == "given":
         entry["initial_candidates"] = len(r.meta["candidates0"])  # objects the record's request fits
     if user is not None:
-        from data_pipelines.tabletop import DONT_UNDERSTAND
-
-        entry["user_resolved"] = bool(user.resolved)  # the answers given leave only the target
-        entry["not_understood"] = sum(a == DONT_UNDERSTAND for _, a in user.history)
+        entry.update(worlds.user_world(data.records).user_entry(user))
     return entry
 
 
@@ -186,27 +170,27 @@ def evaluate(name: str, roles: RoleAssignment, data: EvalData, settings, *, log_
         entries = play(roles, data, settings, answerer="user", progress_factory=progress_factory)
         desc = f"scripted tabletop user (record's style) answers, {_engine_settings(settings, roles)}"
     elif name == "hri":
-        from data_pipelines.tabletop import HRI_SUBSETS, STYLES
-
+        world = worlds.user_world(data.records)
+        hri_subsets, all_styles = world.HRI_SUBSETS, world.STYLES
         subsets = {r.meta.get("hri_subset") if isinstance(r.meta, dict) else None for r in data.records}
-        if not subsets <= set(HRI_SUBSETS):
+        if not subsets <= set(hri_subsets):
             raise SectionUnavailable(f"the HRI bench needs the tabletop hri split (meta.hri_subset in "
-                                     f"{HRI_SUBSETS}); got subsets {sorted(map(str, subsets))}")
-        styles = list(settings.styles) or list(STYLES)
-        bad = set(styles) - set(STYLES)
+                                     f"{hri_subsets}); got subsets {sorted(map(str, subsets))}")
+        styles = list(settings.styles) or list(all_styles)
+        bad = set(styles) - set(all_styles)
         if bad:
-            raise ValueError(f"unknown user styles {sorted(bad)}; known: {STYLES}")
+            raise ValueError(f"unknown user styles {sorted(bad)}; known: {all_styles}")
         entries = play(roles, data, settings, answerer="user", styles=styles, progress_factory=progress_factory)
         desc = (f"scripted users of styles {styles} (each game once per style; fixed record request), "
                 f"{_engine_settings(settings, roles)}")
         out = _summary(entries)
-        out.update(description=desc, log=log_path, styles=styles, subsets=list(HRI_SUBSETS),
-                   per_subset={s: _summary([e for e in entries if e["subset"] == s]) for s in HRI_SUBSETS},
+        out.update(description=desc, log=log_path, styles=styles, subsets=list(hri_subsets),
+                   per_subset={s: _summary([e for e in entries if e["subset"] == s]) for s in hri_subsets},
                    per_style={s: _summary([e for e in entries if e["style"] == s]) for s in styles},
                    per_subset_style={f"{s}/{st}": _summary([e for e in entries if e["subset"] == s
                                                             and e["style"] == st])
-                                     for s in HRI_SUBSETS for st in styles})
-        out["table_md"] = hri_table(out)
+                                     for s in hri_subsets for st in styles})
+        out["table_md"] = hri_table(out, heldout_style=world.HELDOUT_STYLE)
         _write_log(log_path, entries)
         return out
     else:
@@ -220,9 +204,8 @@ def evaluate(name: str, roles: RoleAssignment, data: EvalData, settings, *, log_
 HRI_COLUMNS = (("SR", ("scene", "human", "language", "all")), ("turns", ("mean",)))
 
 
-def hri_table(out: dict[str, Any]) -> str:
-    from data_pipelines.tabletop import HELDOUT_STYLE
-
+def hri_table(out: dict[str, Any], heldout_style: str | None = None) -> str:
+    """The HRI table: a row per user style (`heldout_style` marked as held out), then all styles."""
     def row(label, per_subset, overall):
         r = {"model": label, "SR/all": _x100(overall["success_rate"]), "turns/mean": overall["mean_turns"]}
         for s, v in per_subset.items():
@@ -231,7 +214,7 @@ def hri_table(out: dict[str, Any]) -> str:
 
     rows = []
     for st in out["styles"]:
-        label = f"{st} (held out)" if st == HELDOUT_STYLE else st
+        label = f"{st} (held out)" if st == heldout_style else st
         per = {s: out["per_subset_style"][f"{s}/{st}"] for s in out["subsets"]}
         rows.append(row(label, per, out["per_style"][st]))
     rows.append(row("all styles", out["per_subset"], out))

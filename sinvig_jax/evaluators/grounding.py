@@ -12,9 +12,10 @@
   (`meta.candidates0`): a Guesser that understood the request perfectly but asked nothing.
 
 Each reports the success rate on all records and on the records whose dialogue has >= 1 turn (where
-asking was needed), and the mean IoU. On tabletop records each also carries `by_clue` (see
-`clue_breakdown`): the success rate split by what the scene and dialogue asked of the Guesser, and
-`wrong_object` (see `wrong_objects`): what the boxes on a wrong object are on, and which kind of turn
+asking was needed), and the mean IoU. On the records of a world with evaluation parts of its own
+(`worlds`: the tabletop world, `data_pipelines/tabletop/evaluators.py`) each also carries `by_clue`
+(`clue_breakdown`): the success rate split by what the scene and dialogue asked of the Guesser, and
+`wrong_object` (`wrong_objects`): what the boxes on a wrong object are on, and which kind of turn
 (a "yes", a "no", an open answer) ruled that object out.
 """
 
@@ -24,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from data_pipelines.tabletop.semantics import answer_kind
 from sinvig_jax import metrics
+from sinvig_jax.evaluators import worlds
 from sinvig_jax.evaluators.common import EvalData, Role, generate
 from sinvig_jax.inference import box_tokens_to_pixels
 from sinvig_jax.prompts import Task
@@ -41,52 +42,20 @@ def hit_objects(pred: np.ndarray, data: EvalData) -> np.ndarray:
     return np.asarray(out, np.int64)
 
 
-def tabletop_metas(data: EvalData) -> list[dict[str, Any]] | None:
-    """The records' tabletop meta (with the request's candidates and the dialogue's remaining sets), or
-    None unless every record has it."""
-    metas = [r.meta for r in data.records]
-    if not metas or not all(isinstance(m, dict) and m.get("world") == "tabletop" and "candidates0" in m
-                            and "dialogue" in m for m in metas):
-        return None
-    return metas
-
-
 def wrong_objects(objects: np.ndarray, data: EvalData) -> dict[str, Any] | None:
-    """What the Guesser picked where its box is on an object other than the target (`objects`: the
-    `hit_objects` of its boxes; tabletop records, None for others): the share of those objects that
-    the initial request fits (`candidates0`: the request read right, the dialogue not used) and the
-    share of the target's category (`labels`). A Guesser that reads the request but not the answers
-    has request_candidate 1.0."""
-    if tabletop_metas(data) is None:
-        return None
-    wrong = [(r, int(o)) for r, o in zip(data.records, objects, strict=True) if o >= 0 and o != r.target]
-    if not wrong:
-        return {"n": 0, "request_candidate": None, "same_category": None, "excluded_by": None}
-    # Of the wrong picks the request fits, the kind of turn that ruled each out (`n` of them, and
-    # their share), against how the candidates the answers rule out are ruled out over all the
-    # records: a kind that rules out more of the picks than of the candidates is one the Guesser
-    # does not follow.
-    picked = [excluding_turn(r.meta, o) for r, o in wrong if o in r.meta["candidates0"]]
-    base = [excluding_turn(r.meta, o) for r in data.records for o in r.meta["candidates0"] if o != r.target]
-    kinds = sorted(set(base) | set(picked))
-    return {"n": len(wrong),
-            "request_candidate": float(np.mean([o in r.meta["candidates0"] for r, o in wrong])),
-            "same_category": float(np.mean([r.labels[o] == r.labels[r.target] for r, o in wrong])),
-            "excluded_by": {k: {"n": picked.count(k), "picks": picked.count(k) / len(picked) if picked else None,
-                                "candidates": base.count(k) / len(base)} for k in kinds} if base else None}
+    """What the Guesser picked where its box is on another object than the target (`objects`: the
+    `hit_objects` of its boxes), by the records' world (`worlds`; the tabletop world's
+    `wrong_objects`); None for records of no such world."""
+    world = worlds.of_records(data.records)
+    return world.wrong_objects(objects, data.records) if world is not None else None
 
 
-def excluding_turn(meta: dict[str, Any], obj: int) -> str:
-    """The kind of the first tabletop turn whose remaining set (`dialogue[i].after`) leaves out `obj`,
-    a candidate of the request: 'yes' / 'no' (the answer to a yes/no question), 'open' (an answer
-    naming a value: a colour, a position, ...), 'none' (no turn rules it out; a dialogue that ends
-    with it still in), or 'unknown' (meta without the remaining sets)."""
-    for turn in meta.get("dialogue", ()):
-        if "after" not in turn:
-            return "unknown"  # a world version without the remaining sets
-        if obj not in turn["after"]:
-            return answer_kind(turn)
-    return "none"
+def clue_breakdown(hit: np.ndarray, on_object: np.ndarray, data: EvalData) -> dict[str, Any] | None:
+    """Success split by what the records' world says each record asked of the Guesser (the tabletop
+    world's `clue_breakdown`: initial candidates, request mode, deciding clue, held-out parts); None
+    for records of no such world."""
+    world = worlds.of_records(data.records)
+    return world.clue_breakdown(hit, on_object, data.records) if world is not None else None
 
 
 def summarize_boxes(pred: np.ndarray, data: EvalData) -> dict[str, Any]:
@@ -113,52 +82,6 @@ def summarize_boxes(pred: np.ndarray, data: EvalData) -> dict[str, Any]:
             "by_clue": clue_breakdown(hit, on_object, data),
             "wrong_object": wrong_objects(objects, data),
             "_iou": iou}
-
-
-def deciding_clue(meta: dict[str, Any]) -> str:
-    """What singled the target out in a tabletop dialogue: 'request' when the initial request
-    already fits one object, else the topic of the first turn that left one candidate ('colour',
-    'order', 'near', 'size', 'hpos', 'vpos', 'side', 'category', 'between'), or 'unresolved'."""
-    if len(meta["candidates0"]) == 1:
-        return "request"
-    for turn in meta["dialogue"]:
-        if turn["n_after"] == 1:
-            return str(turn["topic"])
-    return "unresolved"
-
-
-def held_out(meta: dict[str, Any]) -> str:
-    """Which of the world's held-out parts a tabletop record uses (docs/TABLETOP.md): 'none', 'style'
-    (the formal style, whose words train never has), 'combo' (the target is a held-out (colour,
-    category) pair) or 'style+combo'."""
-    parts = [name for name, key in (("style", "heldout_style"), ("combo", "heldout_combo")) if meta.get(key)]
-    return "+".join(parts) or "none"
-
-
-def clue_breakdown(hit: np.ndarray, on_object: np.ndarray, data: EvalData) -> dict[str, Any] | None:
-    """Success split by the tabletop metadata (None for other records): by the number of objects
-    the initial request fits (`candidates0`: 1 = the request alone decides), by the request's mode
-    (attribute description, gesture, ordinal selector, affordance), by `deciding_clue` and by
-    `held_out`. Each group: n, success rate, and the share of boxes on some object that are on the
-    target."""
-    metas = tabletop_metas(data)
-    if metas is None:
-        return None
-    keys = {"initial_candidates": [str(n) if n < 4 else "4+" for n in (len(m["candidates0"]) for m in metas)],
-            "request_mode": [str(m.get("mode", "?")) for m in metas],
-            "deciding_clue": [deciding_clue(m) for m in metas],
-            "held_out": [held_out(m) for m in metas]}
-    out: dict[str, Any] = {}
-    for name, labels in keys.items():
-        labels = np.asarray(labels)
-        groups = {}
-        for g in sorted(set(labels.tolist())):
-            sel = labels == g
-            on = sel & on_object
-            groups[g] = {"n": int(sel.sum()), "success_rate": float(hit[sel].mean()),
-                         "target_given_object": float(hit[on].mean()) if on.any() else None}
-        out[name] = groups
-    return out
 
 
 def guesser_boxes(role: Role, data: EvalData, *, dialogue: bool, beam_size: int, batch_size: int,

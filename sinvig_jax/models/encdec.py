@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
+from sinvig_jax.constants import BIN_OFFSET, NUM_BINS, PAD_ID, RELATION_RANKS
 from sinvig_jax.models.layers import (
     DecoderLayer,
     EncoderLayer,
@@ -44,9 +45,6 @@ from sinvig_jax.models.layers import (
 )
 from sinvig_jax.models.resnet import ResNet, resnet_stride
 
-PAD_ID = 0  # as sinvig_jax.tokenizer.PAD_ID / BIN_OFFSET / NUM_BINS (kept local: models do not
-BIN_OFFSET, NUM_BINS = 4, 1000  # import the data stack)
-RELATION_RANKS = 4  # as sinvig_jax.input_pipeline.RELATION_RANKS
 ATTRIBUTE_HEADS = ("final", "image")  # where the prompt-independent region heads read (config.attribute_heads)
 pos_init = nn.initializers.normal(stddev=0.02)
 
@@ -342,7 +340,7 @@ class Decoder(nn.Module):
         return layer_norm("final_ln", dtype, param_dtype)(x)
 
 
-def smooth_bin_embedding_init(base_init, bin_offset: int = 4, num_bins: int = 1000, num_freqs: int = 16):
+def smooth_bin_embedding_init(base_init, bin_offset: int = BIN_OFFSET, num_bins: int = NUM_BINS, num_freqs: int = 16):
     """Initialiser giving the 1000 location tokens embeddings that vary smoothly with the bin index.
 
     Rows bin_offset..bin_offset+num_bins-1 become a fixed random projection of Fourier features

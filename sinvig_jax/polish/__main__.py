@@ -74,7 +74,7 @@ def run(args, *, llm=None, guesser=None) -> dict[str, Any]:
     from tqdm import tqdm
 
     from sinvig_jax.agent import prepare_image
-    from sinvig_jax.input_pipeline import file_fingerprint
+    from sinvig_jax.fingerprint import file_fingerprint
     from sinvig_jax.metric_writers import MetricWriter
 
     settings = Settings(name=args.name, seed=args.seed, num_scenarios=args.num_scenarios, max_tokens=args.max_tokens,

@@ -24,7 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from data_pipelines import records as rec_lib
-from sinvig_jax.metrics import box_iou
+from sinvig_jax.boxes import box_iou
 from sinvig_jax.polish import dialogue as dl
 from sinvig_jax.polish import prompts as pr
 
