@@ -93,7 +93,7 @@ class PreparedImage:
     def pixels(self, size: int) -> np.ndarray:
         """float32 [size, size, 3] in [-1, 1], warped to a square (as in training)."""
         if size not in self._pixels:
-            from sinvig_jax.input_pipeline import preprocess_image
+            from sinvig_jax.images import preprocess_image
 
             self._pixels[size] = preprocess_image(self.image, size)
         return self._pixels[size]
@@ -231,6 +231,18 @@ def _same_length(**lists: Sequence) -> int:
     return next(iter(lens.values()))
 
 
+COMPILE_CACHE = os.path.join("~", ".cache", "sinvig_jax", "jax_compile")
+
+
+def use_compile_cache(path: str | None = None) -> str:
+    """JAX's persistent compilation cache in `path` (default COMPILE_CACHE), unless the process already
+    has one (`compile_cache.enable_compile_cache`): a warm-up compiles once per machine, later loads read the
+    programs. Returns the directory in use."""
+    from sinvig_jax.compile_cache import enable_compile_cache
+
+    return enable_compile_cache(path or os.environ.get("SINVIG_COMPILE_CACHE") or COMPILE_CACHE)
+
+
 _ROLE_MODELS: dict[str, RoleModel] = {}
 
 
@@ -259,7 +271,7 @@ class Agent:
     def __init__(self, config, variables: Any, tokenizer: tk.Tokenizer, *, beam_size: int | None = None,
                  stop_threshold: float | None = None, max_turns: int | None = None,
                  max_text_len: int | None = None, max_batch: int = 64, enc_buckets: Sequence[int] | None = None,
-                 name: str = ""):
+                 batch_buckets: Sequence[int] | None = None, name: str = ""):
         if tokenizer.vocab_size > config.model.vocab_size:
             raise AgentInputError(f"tokenizer has {tokenizer.vocab_size} ids but the model only "
                                   f"{config.model.vocab_size}: wrong tokenizer for this checkpoint?")
@@ -278,17 +290,23 @@ class Agent:
         self.image_size = int(config.model.image_size)
         self.max_enc_len = int(config.model.max_enc_text_len)
         self.max_batch = int(max_batch)
-        self.batch_buckets = power_of_two_buckets(self.max_batch)
+        self.batch_buckets = tuple(sorted(batch_buckets)) if batch_buckets else power_of_two_buckets(self.max_batch)
+        if self.batch_buckets[-1] != self.max_batch:
+            raise ValueError(f"batch_buckets {self.batch_buckets} must end at max_batch {self.max_batch}")
         self.enc_buckets = tuple(sorted(enc_buckets)) if enc_buckets else length_buckets(self.max_enc_len)
         if self.enc_buckets[-1] != self.max_enc_len:
             raise ValueError(f"enc_buckets {self.enc_buckets} must end at max_enc_text_len {self.max_enc_len}")
 
     @classmethod
     def load(cls, checkpoint_dir: str, *, tokenizer_path: str | None = None, which: str = "latest",
-             weights: str = "auto", **options) -> Agent:
+             weights: str = "auto", warmup: bool | str = False, compile_cache: str | None = None,
+             **options) -> Agent:
         """Loads checkpoint, config and tokenizer once. The tokenizer is `config.tokenizer.path` unless
         `tokenizer_path` is given (a relative path is tried from the cwd, then from the checkpoint dir).
-        `weights`: the moving average or the trained parameters (checkpoint.load_for_inference)."""
+        `weights`: the moving average or the trained parameters (checkpoint.load_for_inference).
+        `warmup`: True (or 'all') compiles every bucketed shape at load, 'single' those of one query
+        (an interactive user), see `warm_up`; `compile_cache` (default COMPILE_CACHE when warming up) is
+        the persistent compilation cache directory, so a later load reads the programs instead."""
         from sinvig_jax import checkpoint as ckpt_lib
 
         config, variables, step = ckpt_lib.load_for_inference(checkpoint_dir, which=which, weights=weights)
@@ -303,19 +321,58 @@ class Agent:
                                     f"(looked at {candidates}); pass tokenizer_path=")
         agent = cls(config, variables, tk.Tokenizer.load(found), name=f"{checkpoint_dir}@{step}", **options)
         agent.step_loaded = step
+        if warmup:
+            use_compile_cache(compile_cache)
+            agent.warm_up(batch_sizes=(1,) if warmup == "single" else None)
         return agent
 
     @classmethod
     def random(cls, config, tokenizer: tk.Tokenizer, *, seed: int = 0, **options) -> Agent:
         """An agent with freshly initialised weights (benchmarks and tests)."""
+        from sinvig_jax.loading import resolve_turn_markers
         from sinvig_jax.models import build_model, init_variables
-        from sinvig_jax.train import resolve_turn_markers
 
         config = config.copy_and_resolve_references()  # the caller's config stays as it was
         resolve_turn_markers(config, tokenizer)  # a model that finds the utterances needs this tokenizer's markers
         variables = jax.jit(lambda r: init_variables(build_model(config.model), r))(jax.random.key(seed))
         options.setdefault("name", f"random{seed}")
         return cls(config, variables, tokenizer, **options)
+
+    def warm_up(self, batch_sizes: Sequence[int] | None = None, text_lengths: Sequence[int] | None = None,
+                roles: Sequence[str] = ("stop", "ask", "ground"), progress: Callable[[str], None] | None = None
+                ) -> dict[str, float]:
+        """Compiles (and runs once, on dummy inputs) the programs that role calls on image features use,
+        for every batch bucket in `batch_sizes` (default: all of `batch_buckets`) and encoder-length
+        bucket in `text_lengths` (default: all of `enc_buckets`), so that no later query waits for a
+        compile. Each value is rounded up to its bucket. `roles`: any of 'stop', 'ask' (also the Oracle
+        and captions: the same text program) and 'ground'. Returns {'programs': n, 'seconds': s}; with a
+        persistent compilation cache (`use_compile_cache`) a later process reads them from disk."""
+        t0 = time.perf_counter()
+        unknown = set(roles) - {"stop", "ask", "ground"}
+        if unknown:
+            raise ValueError(f"unknown roles {sorted(unknown)}: use stop, ask, ground")
+        batches = sorted({bucket(min(int(b), self.max_batch), self.batch_buckets)
+                          for b in (batch_sizes or self.batch_buckets)})
+        lengths = sorted({bucket(min(int(n), self.max_enc_len), self.enc_buckets)
+                          for n in (text_lengths or self.enc_buckets)})
+        calls = {"stop": lambda f, e: self.role.stop_prob(self.variables, f, e),
+                 "ask": self._text_fn,
+                 "ground": lambda f, e: self.role.generate(self.variables, f, e, kind="box",
+                                                           beam_size=self.beam_size)[0]}
+        gray = PreparedImage(Image.new("RGB", (self.image_size, self.image_size), (128, 128, 128)))
+        programs = 0
+        for b in batches:
+            feats = self.image_features([gray] * b)
+            programs += 1
+            for n in lengths:
+                tokens = np.zeros((b, n), np.int32)
+                tokens[:, :4] = tk.BOS_ID  # a few real positions, the rest padding (as a short prompt)
+                for r in roles:
+                    jax.block_until_ready(calls[r](feats, jnp.asarray(tokens)))
+                    programs += 1
+                if progress:
+                    progress(f"warm-up: batch {b}, text {n} ({time.perf_counter() - t0:.1f} s)")
+        return {"programs": programs, "seconds": time.perf_counter() - t0}
 
     # -- plumbing ---------------------------------------------------------------------------------------
     def image_features(self, images: Sequence[ImageLike]) -> ImageFeatures:

@@ -1,0 +1,254 @@
+"""Dynamic batching: one model-worker thread owns the agent; request handlers enqueue queries.
+
+    batcher = Batcher(agent, max_batch=64, max_wait_ms=5)
+    batcher.start()                                   # warms the agent up in the worker, then serves
+    action = await batcher.submit(Query("step", image, request, turns))
+
+The worker takes the first query that arrives, gathers whatever else arrives within `max_wait_ms`
+(at most `max_batch` queries, from every HTTP session and one-shot call alike) and answers them all
+with one batched call per role, as the self-play engine does for its games:
+  1. image features of the queries that have none yet (one ResNet call; a session keeps its row),
+  2. the stop predictor over every query (one call),
+  3. the Questioner over the 'step' queries that are not clear and under the question cap, and the
+     Guesser over the rest (one call each).
+So a batch costs at most four model calls whatever its size, and throughput grows with load instead
+of queueing one query behind another. `max_batch=1` switches batching off (the A/B baseline).
+
+Each call pads its rows to the agent's batch bucket (repeating the first row) so jit only ever sees
+the bucketed shapes that `Agent.warm_up` compiles. Image features are kept on the host (numpy, one
+row per image) and stacked per call: one host-to-device copy per call, and no device-side gathers,
+whose shapes would depend on the batch's make-up and compile anew.
+
+A failing batch is retried query by query, so one bad query fails alone and the worker goes on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import concurrent.futures
+import dataclasses
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Sequence
+
+import jax
+import numpy as np
+from PIL import Image
+
+from sinvig_jax.agent import Agent, PreparedImage, bucket
+from sinvig_jax.inference import ImageFeatures
+
+log = logging.getLogger(__name__)
+
+KINDS = ("step", "ground")
+
+
+def _gray(size: int) -> PreparedImage:
+    return PreparedImage(Image.new("RGB", (size, size), (128, 128, 128)))
+
+
+class Overloaded(RuntimeError):
+    """The queue holds `max_queue` queries already: the caller should retry later (HTTP 503)."""
+
+
+@dataclasses.dataclass
+class Query:
+    """One role call to answer. kind 'step': stop predictor, then a question or the final box (as
+    `Agent.step`); kind 'ground': the box now (one-shot grounding, online correction). `features`: the
+    image's feature row from an earlier Action of the same image (else computed)."""
+
+    kind: str
+    image: PreparedImage
+    request: str
+    turns: tuple[tuple[str, str], ...] = ()
+    features: np.ndarray | None = None
+    future: concurrent.futures.Future = dataclasses.field(default_factory=concurrent.futures.Future, repr=False)
+    enqueued: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"query kind must be one of {KINDS}, got {self.kind!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Action:
+    """The agent's reply to one Query: a question, or a box (pixel xyxy of the original image)."""
+
+    kind: str  # 'question' | 'box'
+    question: str | None
+    box: np.ndarray | None
+    p_yes: float  # the stop predictor's p("yes, it is clear") for the query's dialogue
+    stopped_by: str | None  # box only: 'predictor' | 'cap' (question cap) | 'request' (a 'ground' query)
+    features: np.ndarray  # the image's feature row, for the next query on the same image
+    queue_s: float  # enqueued -> its batch started
+    model_s: float  # its batch's model time
+    batch_size: int  # queries in its batch
+
+
+class Batcher:
+    """The model worker (see the module docstring). Thread-safe `submit_future`; `submit` for asyncio."""
+
+    def __init__(self, agent: Agent, *, max_batch: int = 64, max_wait_ms: float = 5.0, max_queue: int = 1024,
+                 warmup: str = "all", warmup_fn: Callable[[Agent], object] | None = None):
+        if max_batch < 1 or max_batch > agent.max_batch:
+            raise ValueError(f"max_batch must be in [1, {agent.max_batch}] (the agent's max_batch), got {max_batch}")
+        if warmup not in ("all", "single", "none"):
+            raise ValueError(f"warmup must be all, single or none, got {warmup!r}")
+        self.agent = agent
+        self.max_batch = int(max_batch)
+        self.max_wait_s = max(0.0, float(max_wait_ms)) / 1000.0
+        self.max_queue = int(max_queue)
+        self.warmup = warmup
+        self._warmup_fn = warmup_fn
+        self._placement = None
+        self._queue: queue.Queue[Query] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
+        self.ready = threading.Event()
+        self.warmup_result: dict | None = None
+        self.error: BaseException | None = None  # a warm-up failure (the service is then never ready)
+        # metrics, read by the app (ints and a histogram; written by the worker only)
+        self.batches = 0
+        self.queries = 0
+        self.failed = 0
+        self.batch_sizes: collections.Counter[int] = collections.Counter()
+        self.model_seconds = 0.0
+
+    # -- life cycle ------------------------------------------------------------------------------------
+    def start(self) -> Batcher:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="sinvig-model-worker", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        while True:  # whatever is still queued is cancelled, not left hanging
+            try:
+                self._queue.get_nowait().future.cancel()
+            except queue.Empty:
+                break
+
+    @property
+    def pending(self) -> int:
+        return self._queue.qsize()
+
+    def warmup_batches(self) -> tuple[int, ...]:
+        """The batch buckets this batcher's calls can use."""
+        return tuple(b for b in self.agent.batch_buckets if b <= bucket(self.max_batch, self.agent.batch_buckets))
+
+    # -- submitting ------------------------------------------------------------------------------------
+    def submit_future(self, q: Query) -> concurrent.futures.Future:
+        if self._stopping.is_set():
+            raise RuntimeError("the model worker is stopped")
+        if self._queue.qsize() >= self.max_queue:
+            raise Overloaded(f"{self._queue.qsize()} queries are waiting (max_queue {self.max_queue}); retry later")
+        q.enqueued = time.perf_counter()
+        self._queue.put(q)
+        return q.future
+
+    async def submit(self, q: Query, timeout: float | None = None) -> Action:
+        """The Action for `q`; asyncio.TimeoutError after `timeout` s (the query is then cancelled)."""
+        fut = asyncio.wrap_future(self.submit_future(q))
+        return await asyncio.wait_for(fut, timeout)
+
+    # -- the worker ------------------------------------------------------------------------------------
+    def _run(self) -> None:
+        try:
+            self._warm_up()
+        except BaseException as e:  # noqa: BLE001 - reported by readiness; the worker must not die silently
+            log.exception("warm-up failed")
+            self.error = e
+            return
+        self.ready.set()
+        while not self._stopping.is_set():
+            try:
+                first = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            batch = [first]
+            deadline = time.perf_counter() + self.max_wait_s
+            while len(batch) < self.max_batch:
+                left = deadline - time.perf_counter()
+                try:
+                    batch.append(self._queue.get(timeout=left) if left > 0 else self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            batch = [q for q in batch if q.future.set_running_or_notify_cancel()]  # drops timed-out queries
+            if batch:
+                self._answer(batch)
+
+    def _warm_up(self) -> None:
+        if self._warmup_fn is not None:
+            self.warmup_result = {"custom": self._warmup_fn(self.agent)}
+        elif self.warmup != "none":
+            batches = (1,) if self.warmup == "single" else self.warmup_batches()
+            self.warmup_result = self.agent.warm_up(batch_sizes=batches, progress=log.info)
+            log.info("warm-up: %d programs in %.1f s", self.warmup_result["programs"], self.warmup_result["seconds"])
+
+    def _put(self, rows: np.ndarray) -> ImageFeatures:
+        """Stacked host feature rows on the device, placed as the agent's own features are (committed to
+        its device or not, as its weights are): jit keys its compiled programs on that too."""
+        if self._placement is None:
+            feats = self.agent.image_features([_gray(self.agent.image_size)]).feats
+            self._placement = feats.sharding if feats.committed else False
+        return ImageFeatures(jax.device_put(rows, self._placement or None))
+
+    def _answer(self, batch: list[Query]) -> None:
+        t0 = time.perf_counter()
+        try:
+            actions = self._actions(batch)
+        except Exception as e:  # noqa: BLE001
+            if len(batch) == 1:
+                self.failed += 1
+                batch[0].future.set_exception(e)
+                return
+            for q in batch:  # isolate the query that fails
+                self._answer([q])
+            return
+        model_s = time.perf_counter() - t0
+        self.batches += 1
+        self.queries += len(batch)
+        self.batch_sizes[len(batch)] += 1
+        self.model_seconds += model_s
+        for q, (kind, question, box, p, stopped_by, feats) in zip(batch, actions, strict=True):
+            q.future.set_result(Action(kind, question, box, p, stopped_by, feats, t0 - q.enqueued, model_s,
+                                       len(batch)))
+
+    def _call(self, fn, queries: Sequence[Query]):
+        """fn(images, requests, turns, features=...) over `queries` padded to their batch bucket."""
+        n = len(queries)
+        rows = list(queries) + [queries[0]] * (bucket(n, self.agent.batch_buckets) - n)
+        feats = self._put(np.stack([q.features for q in rows]))
+        out = fn([q.image for q in rows], [q.request for q in rows], [q.turns for q in rows], features=feats)
+        return out[:n]
+
+    def _actions(self, batch: list[Query]) -> list[tuple]:
+        agent = self.agent
+        missing = [q for q in batch if q.features is None]
+        if missing:  # one ResNet call for the new images, padded to the bucket (no gather of a sub-batch)
+            b = bucket(len(missing), agent.batch_buckets)
+            images = [q.image for q in missing] + [missing[0].image] * (b - len(missing))
+            feats = np.asarray(agent.image_features(images).feats)
+            for q, row in zip(missing, feats, strict=False):
+                q.features = row
+        p_yes = self._call(agent.stop_batch, batch)
+        ask = [i for i, q in enumerate(batch) if q.kind == "step" and p_yes[i] < agent.stop_threshold
+               and len(q.turns) < agent.max_turns]
+        asked = set(ask)
+        ground = [i for i in range(len(batch)) if i not in asked]
+        questions = self._call(agent.ask_batch, [batch[i] for i in ask]) if ask else []
+        boxes = self._call(agent.ground_batch, [batch[i] for i in ground]) if ground else []
+        out: list[tuple] = [()] * len(batch)
+        for i, question in zip(ask, questions, strict=True):
+            out[i] = ("question", question, None, float(p_yes[i]), None, batch[i].features)
+        for i, box in zip(ground, boxes, strict=True):
+            q = batch[i]
+            why = "request" if q.kind == "ground" else "predictor" if p_yes[i] >= agent.stop_threshold else "cap"
+            out[i] = ("box", None, np.asarray(box, np.float32), float(p_yes[i]), why, q.features)
+        return out
