@@ -3,8 +3,8 @@ width comes up, and the mean width. Each shape is one compile of the train step,
 choose `data.length_buckets`, `data.dec_length_buckets` and `data.batch_shapes` for a dataset without
 training (the input pipeline alone, in-process, no JAX).
 
-  python benchmarks/batch_shapes.py --batches 600
-  python benchmarks/batch_shapes.py --batches 600 --config.data.batch_shapes="()"   # every pair of sizes
+  python -m benchmarks.batch_shapes --batches 600
+  python -m benchmarks.batch_shapes --batches 600 --config.data.batch_shapes="()"   # every pair of sizes
 """
 
 from __future__ import annotations

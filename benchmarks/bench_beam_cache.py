@@ -1,7 +1,7 @@
 """What re-gathering the encoder-side cache costs beam search, at a chosen model shape, without a model.
 
-  python benchmarks/bench_beam_cache.py                                  # sinvig_huge decoder shapes
-  python benchmarks/bench_beam_cache.py --layers 2 --heads 4 --head_dim 32 --src 112   # tabletop_tiny
+  python -m benchmarks.bench_beam_cache                                  # sinvig_huge decoder shapes
+  python -m benchmarks.bench_beam_cache --layers 2 --heads 4 --head_dim 32 --src 112   # tabletop_tiny
 
 `decoding.beam_search` over a cache shaped like the model's (per decoder layer: self-attention K/V
 [B*K, max_len, H, Dh] and cross-attention K/V [B*K, S, H, Dh], plus the encoder mask) with a
@@ -15,17 +15,13 @@ traffic alone; a real decoder step adds its attention and FFN work on top. Print
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import jax
+import jax.numpy as jnp
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-
-from sinvig_jax import decoding  # noqa: E402
-from sinvig_jax.inference import encoder_side_cache  # noqa: E402
+from sinvig_jax import decoding
+from sinvig_jax.inference import encoder_side_cache
 
 
 def main(argv=None) -> None:

@@ -1,8 +1,8 @@
 """Agent latency per turn and self-play throughput, on a checkpoint or on random weights.
 
-  python benchmarks/bench_inference.py --checkpoint workdirs/tabletop_r0
-  python benchmarks/bench_inference.py --config configs/tabletop_tiny.py --random_weights
-  python benchmarks/bench_inference.py --config configs/sinvig_huge.py --random_weights      # on a GPU
+  python -m benchmarks.bench_inference --checkpoint workdirs/tabletop_r0
+  python -m benchmarks.bench_inference --config configs/tabletop_tiny.py --random_weights
+  python -m benchmarks.bench_inference --config configs/sinvig_huge.py --random_weights      # on a GPU
 
 Per-turn latency is `Agent.step` wall time (stop predictor + a question, or stop predictor + the
 box), median and p90 over --turns turns after warm-up, at each --beams size; the dialogue context
@@ -30,17 +30,14 @@ import sys
 import tempfile
 import time
 
+import jax
 import numpy as np
+from PIL import Image
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-import jax  # noqa: E402
-from PIL import Image  # noqa: E402
-
-from sinvig_jax import config_lib  # noqa: E402
-from sinvig_jax.agent import Agent, prepare_image  # noqa: E402
-from sinvig_jax.selfplay_engine import GameSpec, SelfPlayEngine  # noqa: E402
-from sinvig_jax.tokenizer import Tokenizer  # noqa: E402
+from sinvig_jax import config_lib
+from sinvig_jax.agent import Agent, prepare_image
+from sinvig_jax.selfplay_engine import GameSpec, SelfPlayEngine
+from sinvig_jax.tokenizer import Tokenizer
 
 _WORDS = ("give me the red blue green yellow white black cup mug ball box bowl bottle plate book which one is it "
           "yes no left right top bottom near between second from please thanks big small that this on table do "

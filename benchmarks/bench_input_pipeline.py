@@ -3,8 +3,8 @@
 Uses data/tabletop/train.arrayrecord (+ tokenizer.model) when present, otherwise a few hundred
 tabletop-like records drawn with Pillow (96 px scenes of 3-7 coloured shapes, 0-5 Q/A turns):
 
-  python benchmarks/bench_input_pipeline.py [--records 400] [--seconds 8] [--workers 0 1 2]
-  python benchmarks/bench_input_pipeline.py --config configs/tabletop_tiny.py [--config.k=v ...]
+  python -m benchmarks.bench_input_pipeline [--records 400] [--seconds 8] [--workers 0 1 2]
+  python -m benchmarks.bench_input_pipeline --config configs/tabletop_tiny.py [--config.k=v ...]
 
 --config measures a training config's own pipeline (its mixture, tasks, region targets, length buckets,
 image size) on its data.dir instead of the default one-source config below.
@@ -24,12 +24,10 @@ import time
 import numpy as np
 from PIL import Image, ImageDraw
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from data_pipelines import records as rec_lib  # noqa: E402
-from sinvig_jax import config_lib  # noqa: E402
-from sinvig_jax import input_pipeline as ip  # noqa: E402
-from sinvig_jax.tokenizer import Tokenizer  # noqa: E402
+from data_pipelines import records as rec_lib
+from sinvig_jax import config_lib
+from sinvig_jax import input_pipeline as ip
+from sinvig_jax.tokenizer import Tokenizer
 
 COLOURS = {"red": (210, 40, 40), "green": (40, 170, 60), "blue": (40, 70, 210), "yellow": (230, 210, 40)}
 SHAPES = ("cup", "ball", "box", "bowl")

@@ -1,6 +1,6 @@
 """Forward + backward time of the ResNet backbone and of its parts (stems, residual blocks) on this machine.
 
-  python benchmarks/bench_resnet.py [--batch 32] [--image_size 96] [--width 16] [--reps 5]
+  python -m benchmarks.bench_resnet [--batch 32] [--image_size 96] [--width 16] [--reps 5]
 
 Each part is a jitted `grad` of mean(output ** 2) on random inputs of the shape it sees inside a
 depth-18, 3-stage ResNet (the `tabletop_tiny` backbone at the given size and width), timed after a
@@ -10,18 +10,14 @@ warm-up call; the table gives the best of 3 rounds of `--reps` calls, in ms per 
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import flax.linen as nn  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from sinvig_jax.models.resnet import BasicBlock, ResNet, norm_layer  # noqa: E402
+from sinvig_jax.models.resnet import BasicBlock, ResNet, norm_layer
 
 
 class _Stem(nn.Module):

@@ -1,7 +1,7 @@
 """Train-step throughput, compile time and model FLOPs utilisation (MFU) for a config on this machine.
 
-  python benchmarks/bench_train.py --config configs/tabletop_tiny.py [--batch 32] [--steps 20]
-  python benchmarks/bench_train.py --enc_len 48 --dec_len 8 --vs "train.region_cells=0" --vs "model.dropout=0.0"
+  python -m benchmarks.bench_train --config configs/tabletop_tiny.py [--batch 32] [--steps 20]
+  python -m benchmarks.bench_train --enc_len 48 --dec_len 8 --vs "train.region_cells=0" --vs "model.dropout=0.0"
 
 --vs adds arms (space-separated config overrides on top of the command line's, and XLA options for that
 arm's compile alone as xla.xla_NAME=VALUE, e.g. --vs "xla.xla_cpu_use_onednn=true"): each compiles its own

@@ -1,6 +1,6 @@
 """Where a train step's time goes: per-op times from a `jax.profiler` trace, grouped by the HLO op names.
 
-  python benchmarks/profile_step.py --enc_len 48 --dec_len 8 [--steps 5] [--config.k=v ...]
+  python -m benchmarks.profile_step --enc_len 48 --dec_len 8 [--steps 5] [--config.k=v ...]
 
 Builds the step as bench_train.py does (synthetic batch of the config's shapes), traces `--steps` steps
 with a perfetto trace, maps each XLA thunk event to its instruction's `op_name` metadata in the compiled
@@ -20,12 +20,10 @@ import re
 import sys
 import tempfile
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import jax
 
-import jax  # noqa: E402
-
-from benchmarks.bench_train import build_arm  # noqa: E402
-from sinvig_jax import config_lib  # noqa: E402
+from benchmarks.bench_train import build_arm
+from sinvig_jax import config_lib
 
 
 def category(op: str) -> str:

@@ -390,10 +390,10 @@ def test_twins_answer_a_turn_the_other_way_and_follow_it(train, tmp_path):
 
 
 def test_contrast_pairs_differ_in_the_flipped_answer_alone(train):
-    """benchmarks/contrast_pairs.py: each dialogue with a last-yes / no-turn twin, beside it in order; a
+    """analysis/contrast_pairs.py: each dialogue with a last-yes / no-turn twin, beside it in order; a
     "minimal" pair's prompts are word for word the same but for that turn's answer, which flips
     polarity, and their targets differ; a "continued" pair's twin goes on past it."""
-    from benchmarks.contrast_pairs import contrast_pairs, pair_scores, table
+    from analysis.contrast_pairs import contrast_pairs, pair_scores, table
     from data_pipelines.tabletop.semantics import answer_kind
     from sinvig_jax.evaluators.common import EvalData
 

@@ -1,7 +1,7 @@
 """Markdown table of a training run's curve from its metrics.jsonl.
 
-  python benchmarks/curve_table.py workdirs/tabletop_r0 [--every 250]
-  python benchmarks/curve_table.py workdirs/tabletop_r0 --mean_from 1500 --keys train/region_target_acc
+  python -m analysis.curve_table workdirs/tabletop_r0 [--every 250]
+  python -m analysis.curve_table workdirs/tabletop_r0 --mean_from 1500 --keys train/region_target_acc
 
 With --mean_from STEP: instead of the table, the mean of each --keys metric over the logged steps >= STEP
 and the median logged examples/s of the whole run, and the seconds the run waited on compiles

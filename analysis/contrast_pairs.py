@@ -1,6 +1,6 @@
 """Does the Guesser read a yes / no answer? Contrast pairs: each dialogue beside its twin with that answer flipped.
 
-  python benchmarks/contrast_pairs.py workdirs/r0_a [workdirs/r0_b ...] [--splits val,test] [--data data/tabletop]
+  python -m analysis.contrast_pairs workdirs/r0_a [workdirs/r0_b ...] [--splits val,test] [--data data/tabletop]
 
 The twin of a dialogue (`data_pipelines.tabletop.twins`, its last yes / no turn) keeps the image, the
 request, the earlier turns and that question word for word, gives the question the other answer and
@@ -26,19 +26,16 @@ writes the numbers as JSON.
 from __future__ import annotations
 
 import collections
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from benchmarks.group_tables import arguments, report  # noqa: E402
-from data_pipelines.tabletop import twins as twins_lib  # noqa: E402
-from data_pipelines.tabletop.semantics import answer_kind  # noqa: E402
-from sinvig_jax import metrics  # noqa: E402
-from sinvig_jax.evaluators.common import EvalData, load_role  # noqa: E402
-from sinvig_jax.evaluators.grounding import guesser_boxes, hit_objects  # noqa: E402
+from analysis.group_tables import arguments, report
+from data_pipelines.tabletop import twins as twins_lib
+from data_pipelines.tabletop.semantics import answer_kind
+from sinvig_jax import metrics
+from sinvig_jax.evaluators.common import EvalData, load_role
+from sinvig_jax.evaluators.grounding import guesser_boxes, hit_objects
 
 COLUMNS = ("original", "twin", "both", "twin_on_orig", "same_box")
 

@@ -1,6 +1,6 @@
 """How well the training-only region heads of a checkpoint do on held-out scenes, per task.
 
-  python benchmarks/region_probe.py --checkpoint workdirs/tabletop_r0 [--data data/tabletop] [--split val]
+  python -m analysis.region_probe --checkpoint workdirs/tabletop_r0 [--data data/tabletop] [--split val]
 
 The heads (model.region_heads, model.candidate_head) read the encoder's image tokens. What they get
 right on records the model never trained on says how far the encoder has bound the prompt to the
@@ -27,18 +27,14 @@ Prints a markdown table; --out writes the numbers as JSON.
 from __future__ import annotations
 
 import json
-import os
-import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import jax
+import numpy as np
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-
-from benchmarks.image_use import eval_arguments, load_probe  # noqa: E402
-from sinvig_jax import metrics  # noqa: E402
-from sinvig_jax.input_pipeline import TASKS  # noqa: E402
-from sinvig_jax.tokenizer import bins_to_box  # noqa: E402
+from analysis.image_use import eval_arguments, load_probe
+from sinvig_jax import metrics
+from sinvig_jax.input_pipeline import TASKS
+from sinvig_jax.tokenizer import bins_to_box
 
 
 def bag_hits(logits: np.ndarray, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

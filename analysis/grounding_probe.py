@@ -1,10 +1,10 @@
 """Grounding probe: a short in-memory training run on the Guesser and detection tasks, to compare model
 variants by how soon the Guesser finds objects and reads the request.
 
-  python benchmarks/grounding_probe.py --steps 1200 [--config configs/tabletop_tiny.py] [--config.k=v ...]
-  python benchmarks/grounding_probe.py --steps 1000 --config.model.resnet_stages=2     # 8x8 image grid
-  python benchmarks/grounding_probe.py --steps 1200 --detection_attributes             # "red star" labels
-  python benchmarks/grounding_probe.py --steps 800 --config.model.region_heads=True    # dense grounding heads
+  python -m analysis.grounding_probe --steps 1200 [--config configs/tabletop_tiny.py] [--config.k=v ...]
+  python -m analysis.grounding_probe --steps 1000 --config.model.resnet_stages=2     # 8x8 image grid
+  python -m analysis.grounding_probe --steps 1200 --detection_attributes             # "red star" labels
+  python -m analysis.grounding_probe --steps 800 --config.model.region_heads=True    # dense grounding heads
 
 Trains from scratch on the first --train records of the tabletop `refer` split (requests that alone
 pick the target; tasks guesser + detection, every example of each record kept in memory, batches drawn
@@ -37,22 +37,21 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from data_pipelines.records import RecordReader  # noqa: E402
-from sinvig_jax import config_lib, optim  # noqa: E402
-from sinvig_jax import tokenizer as tk  # noqa: E402
-from sinvig_jax.evaluators import grounding  # noqa: E402
-from sinvig_jax.evaluators.common import EvalData  # noqa: E402
-from sinvig_jax.inference import make_grounder  # noqa: E402
-from sinvig_jax.input_pipeline import REGION_KEYS, expand_record  # noqa: E402
-from sinvig_jax.models import build_model  # noqa: E402
-from sinvig_jax.prompts import Task  # noqa: E402
-from sinvig_jax.train import cross_entropy, init_state, make_train_step, resolve_turn_markers  # noqa: E402
+from data_pipelines.records import RecordReader
+from sinvig_jax import config_lib, optim
+from sinvig_jax import tokenizer as tk
+from sinvig_jax.evaluators import grounding
+from sinvig_jax.evaluators.common import EvalData
+from sinvig_jax.inference import make_grounder
+from sinvig_jax.input_pipeline import REGION_KEYS, expand_record
+from sinvig_jax.loading import resolve_turn_markers
+from sinvig_jax.models import build_model
+from sinvig_jax.prompts import Task
+from sinvig_jax.train import cross_entropy, init_state, make_train_step
 
 KEYS = ("image", "enc_tokens", "dec_inputs", "dec_targets", "task_id")
 

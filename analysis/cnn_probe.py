@@ -1,10 +1,10 @@
 """CNN probe: how fast the model's ResNet alone learns what is in each image-grid cell.
 
-  python benchmarks/cnn_probe.py --steps 800                      # the tabletop_tiny ResNet (64 px, 4x4 grid)
-  python benchmarks/cnn_probe.py --steps 800 --coord_channels     # with CoordConv input planes
-  python benchmarks/cnn_probe.py --steps 800 --stages 2           # 8x8 grid
-  python benchmarks/cnn_probe.py --steps 800 --image_size 96      # 6x6 grid (the config's size now)
-  python benchmarks/cnn_probe.py --steps 800 --groups 4           # GroupNorm with 4 groups
+  python -m analysis.cnn_probe --steps 800                      # the tabletop_tiny ResNet (64 px, 4x4 grid)
+  python -m analysis.cnn_probe --steps 800 --coord_channels     # with CoordConv input planes
+  python -m analysis.cnn_probe --steps 800 --stages 2           # 8x8 grid
+  python -m analysis.cnn_probe --steps 800 --image_size 96      # 6x6 grid (the config's size now)
+  python -m analysis.cnn_probe --steps 800 --groups 4           # GroupNorm with 4 groups
 
 Trains the ResNet (depth 18, --width, --stages, GroupNorm with at most --groups groups) with a per-cell
 head (Dense 128 + GELU, then a colour-word classifier, an 8-way category classifier and four 1000-way
@@ -14,29 +14,27 @@ rule, `cell_categories`), AdamW --lr, batch 32, Gaussian bin targets of std 10 b
 it prints the colour and category accuracy and the mean absolute bin error (of 1000 bins across the
 image), on the training batch and on the --heldout records that follow the training ones. No
 transformer and no language: it separates "the image features carry the objects" from "the model
-binds the request to them" (benchmarks/grounding_probe.py).
+binds the request to them" (analysis/grounding_probe.py).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
 
-import flax.linen as nn  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import optax  # noqa: E402
-
-from data_pipelines.records import RecordReader  # noqa: E402
-from data_pipelines.tabletop.vocab import CATEGORIES  # noqa: E402
-from sinvig_jax import tokenizer as tk  # noqa: E402
-from sinvig_jax.input_pipeline import cell_objects, preprocess_image, region_targets  # noqa: E402
-from sinvig_jax.models.resnet import ResNet, resnet_stride  # noqa: E402
+from data_pipelines.records import RecordReader
+from data_pipelines.tabletop.vocab import CATEGORIES
+from sinvig_jax import tokenizer as tk
+from sinvig_jax.images import preprocess_image
+from sinvig_jax.input_pipeline import cell_objects, region_targets
+from sinvig_jax.models.resnet import ResNet, resnet_stride
 
 
 class CellProbe(nn.Module):

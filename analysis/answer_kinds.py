@@ -1,6 +1,6 @@
 """Where the Guesser's boxes land, by the kind of the dialogue's last answer: yes, no, open or none.
 
-  python benchmarks/answer_kinds.py workdirs/r0_a [workdirs/r0_b ...] [--splits val,test] [--data data/tabletop]
+  python -m analysis.answer_kinds workdirs/r0_a [workdirs/r0_b ...] [--splits val,test] [--data data/tabletop]
 
 A yes / no question usually names the object it asks about ("is it the small one?"). After a "yes"
 that object is the target; after a "no" it is the one object the answer rules out. A Guesser that
@@ -22,18 +22,15 @@ Prints a markdown table; --out writes the numbers as JSON.
 from __future__ import annotations
 
 import collections
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from benchmarks.group_tables import arguments, report  # noqa: E402
-from data_pipelines.tabletop.semantics import answer_kind  # noqa: E402
-from sinvig_jax import metrics  # noqa: E402
-from sinvig_jax.evaluators.common import EvalData, load_role  # noqa: E402
-from sinvig_jax.evaluators.grounding import guesser_boxes, hit_objects  # noqa: E402
+from analysis.group_tables import arguments, report
+from data_pipelines.tabletop.semantics import answer_kind
+from sinvig_jax import metrics
+from sinvig_jax.evaluators.common import EvalData, load_role
+from sinvig_jax.evaluators.grounding import guesser_boxes, hit_objects
 
 KINDS = ("yes", "no", "open", "none")
 

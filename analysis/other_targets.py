@@ -1,6 +1,6 @@
 """Does the Guesser read the request, or recall the scene's target? Requests for other objects.
 
-  python benchmarks/other_targets.py --checkpoint workdirs/tabletop_r0 [--splits train,val] [--max_records 300]
+  python -m analysis.other_targets --checkpoint workdirs/tabletop_r0 [--splits train,val] [--max_records 300]
 
 Each dialogue record of the tabletop world has one scene and one target, so on the scenes it trained
 on a Guesser can score by recalling "this image -> that box" without reading the words. This probe
@@ -23,19 +23,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from data_pipelines.tabletop import language  # noqa: E402
-from data_pipelines.tabletop.scene import scene_from_meta  # noqa: E402
-from data_pipelines.tabletop.semantics import Description, match  # noqa: E402
-from sinvig_jax import metrics  # noqa: E402
-from sinvig_jax.evaluators.common import EvalData, load_role  # noqa: E402
-from sinvig_jax.evaluators.grounding import guesser_boxes, hit_objects  # noqa: E402
+from data_pipelines.tabletop import language
+from data_pipelines.tabletop.scene import scene_from_meta
+from data_pipelines.tabletop.semantics import Description, match
+from sinvig_jax import metrics
+from sinvig_jax.evaluators.common import EvalData, load_role
+from sinvig_jax.evaluators.grounding import guesser_boxes, hit_objects
 
 
 def other_target_records(data: EvalData, seed: int = 0) -> tuple[list, np.ndarray, np.ndarray]:

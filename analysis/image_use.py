@@ -3,7 +3,7 @@ images shifted by one row among the batch's examples of the same task (every exa
 record's picture), and vs the encoder text shifted likewise (another record's prompt of the same task:
 request, dialogue, question; the fixed caption and detection prompts cannot change).
 
-  python benchmarks/image_use.py --checkpoint workdirs/tabletop_r0 [--data data/tabletop] [--split val]
+  python -m analysis.image_use --checkpoint workdirs/tabletop_r0 [--data data/tabletop] [--split val]
 
 A model that ignores the image scores the same with both images; the gap (shuffled - true, nats per
 target token) is what the picture is worth to each role, and the text gap what the prompt is worth
@@ -15,20 +15,16 @@ was trained on, --max_examples examples in all. Prints a markdown table.
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from sinvig_jax import checkpoint as ckpt_lib  # noqa: E402
-from sinvig_jax.input_pipeline import TASKS, make_eval_batches, trained_tasks  # noqa: E402
-from sinvig_jax.models import build_model  # noqa: E402
-from sinvig_jax.tokenizer import Tokenizer  # noqa: E402
-from sinvig_jax.train import cross_entropy, task_sums  # noqa: E402
+from sinvig_jax import checkpoint as ckpt_lib
+from sinvig_jax.input_pipeline import TASKS, make_eval_batches, trained_tasks
+from sinvig_jax.models import build_model
+from sinvig_jax.tokenizer import Tokenizer
+from sinvig_jax.train import cross_entropy, task_sums
 
 
 def shift_within_task(x: np.ndarray, task_id: np.ndarray) -> np.ndarray:

@@ -1,6 +1,6 @@
 """How often the relation head's targets answer the tabletop dialogues' relational questions.
 
-  python benchmarks/relation_agreement.py --data data/tabletop --split train [--config configs/X.py] [--tokenizer PATH]
+  python -m analysis.relation_agreement --data data/tabletop --split train [--config configs/X.py] [--tokenizer PATH]
 
 The head's targets (`input_pipeline.relation_targets`) come from boxes and labels alone: a cell's rank
 among its label's objects from the left / right, and the labels it is the nearest object of its label

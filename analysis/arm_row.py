@@ -1,6 +1,6 @@
 """One markdown row per training run for the R0 tables of BENCHMARKS.md, from its workdir.
 
-  python benchmarks/arm_row.py workdirs/r0_a workdirs/r0_b ...
+  python -m analysis.arm_row workdirs/r0_a workdirs/r0_b ...
 
 Reads `metrics.jsonl` (steps, the val curve at the eval steps, median examples/s, compile seconds)
 and the results of

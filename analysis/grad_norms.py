@@ -1,6 +1,6 @@
 """Gradient norm of each loss term of the train step, per training batch, at a checkpoint.
 
-  python benchmarks/grad_norms.py --checkpoint workdirs/r0_cand --batches 24
+  python -m analysis.grad_norms --checkpoint workdirs/r0_cand --batches 24
 
 The trainer clips the summed gradient to optim.clip_norm before AdamW, so each term's share of an update
 is set by its gradient's norm, not by its loss value. For each of --batches batches of the checkpoint's own
@@ -20,21 +20,18 @@ first batch of each width is slow.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import optax  # noqa: E402
-
-from sinvig_jax import checkpoint as ckpt_lib  # noqa: E402
-from sinvig_jax import input_pipeline as ip  # noqa: E402
-from sinvig_jax import train as tr  # noqa: E402
-from sinvig_jax.models import build_model  # noqa: E402
-from sinvig_jax.tokenizer import Tokenizer  # noqa: E402
+from sinvig_jax import checkpoint as ckpt_lib
+from sinvig_jax import input_pipeline as ip
+from sinvig_jax import train as tr
+from sinvig_jax.models import build_model
+from sinvig_jax.tokenizer import Tokenizer
 
 
 def main(argv=None) -> int:

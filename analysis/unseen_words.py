@@ -1,6 +1,6 @@
 """Which words of the held-out splits the training splits never have, by phrasing style.
 
-  python benchmarks/unseen_words.py [--data data/tabletop] [--train train,refer] [--splits val,test]
+  python -m analysis.unseen_words [--data data/tabletop] [--train train,refer] [--splits val,test]
 
 The vocabulary is every lower-case word of the training splits' requests, questions, answers and
 captions. For each held-out split it prints, per style (tabletop meta `style`), the dialogues whose
@@ -13,11 +13,8 @@ import argparse
 import collections
 import os
 import re
-import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from data_pipelines.records import read_records  # noqa: E402
+from data_pipelines.records import read_records
 
 WORD = re.compile(r"[a-z]+")
 
