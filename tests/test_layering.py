@@ -1,11 +1,13 @@
 """The layers of docs/DESIGN.md ("Layers"), checked: no module imports one of a layer it may not use.
 
-Every module of sinvig_jax/, data_pipelines/, benchmarks/ and analysis/ is parsed with `ast` (no import
-runs), and every import in it, at module level or inside a function, is resolved to the project module
-it names. A module's layer is the first row of LAYERS whose patterns match its name; a layer may import
-its own modules and those of the layers it lists. A project module that matches no row is an error too,
-so a new module is placed in a layer when it is written. Imports by name through a registry
-(`sinvig_jax.evaluators.worlds`) are not imports, by design.
+Every module of sinvig_jax/, data_pipelines/, configs/, benchmarks/ and analysis/ is parsed with `ast`
+(no import runs), and every import in it, at module level or inside a function, is resolved to the
+project module it names. A module's layer is the row of LAYERS whose pattern matches its name most
+closely (an exact name before a wildcard: `sinvig_jax.llm.questioner` plays a role beside the agent,
+the rest of `llm/` is a library below it); a layer may import its own modules and those of the layers it
+lists. A project module that matches no row is an error too, so a new module is placed in a layer when
+it is written. Imports by name through a registry (`sinvig_jax.evaluators.worlds`) are not imports, by
+design.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
     ("training", ("sinvig_jax.train", "sinvig_jax.losses", "sinvig_jax.losses.*", "sinvig_jax.proj",
                   "sinvig_jax.proj.*"),
      ("foundation", "host", "text", "model", "decoding", "checkpoint", "pipeline")),
-    ("agent", ("sinvig_jax.agent", "sinvig_jax.selfplay_engine"),
+    ("agent", ("sinvig_jax.agent", "sinvig_jax.selfplay_engine", "sinvig_jax.llm.questioner"),
      ("foundation", "host", "text", "model", "decoding", "checkpoint")),
     ("evaluation", ("sinvig_jax.evaluators", "sinvig_jax.evaluators.*", "sinvig_jax.selfplay"),
      ("foundation", "host", "text", "model", "decoding", "checkpoint", "agent")),
@@ -68,8 +70,10 @@ def project_modules() -> dict[str, pathlib.Path]:
 
 
 def layer_of(name: str) -> str | None:
-    return next((layer for layer, patterns, _ in LAYERS if any(fnmatch.fnmatchcase(name, p) for p in patterns)),
-                None)
+    """The layer of the most specific pattern matching `name` (an exact name beats a wildcard)."""
+    hits = [(p == name, len(p), layer) for layer, patterns, _ in LAYERS for p in patterns
+            if fnmatch.fnmatchcase(name, p)]
+    return max(hits)[2] if hits else None
 
 
 def imports_of(name: str, path: pathlib.Path, known: set[str]) -> list[tuple[int, str]]:
