@@ -431,6 +431,8 @@ class _Server:
             return h._send(200, b"<html>gateway</html>", "text/html")
         if model == "nochoices":
             return h._send(200, {"object": "chat.completion", "choices": []})
+        if model == "vision-q":
+            return h._send(200, self.reply('Robot: "Do you mean the RED cup on the left?" I see two cups.\nmore'))
         if model == "filtered":
             return h._send(200, self.reply("", finish="content_filter"))
         return h._send(404, {"error": {"message": f"The model `{model}` does not exist"}})
@@ -537,6 +539,31 @@ def test_http_behind_the_cache(server, tmp_path):
     before = server.count("echo")
     first = llm.complete(["q 1", "q 2"])
     assert llm.complete(["q 2", "q 1"]) == first[::-1] and server.count("echo") - before == 2
+
+
+def test_llm_questioner_sends_image_and_dialogue(server):
+    import base64
+
+    from PIL import Image
+
+    from sinvig_jax.llm.questioner import LLMQuestioner, clean_question
+
+    q = LLMQuestioner(_client(server, "vision-q"), max_side=32)
+    image = Image.new("RGB", (64, 48), (0, 128, 255))
+    got = q.ask_batch([image, np.zeros((20, 30, 3), np.uint8)], ["give me the cup", "the bowl"],
+                      [[("the red one?", "yes")], []], features=q.image_features([image]).take([0, 1]))
+    assert got == ["do you mean the red cup on the left?"] * 2
+    sent = [r for r in server.requests if r["model"] == "vision-q"]
+    first = next(r for r in sent if "give me the cup" in json.dumps(r))
+    assert first["messages"][0]["role"] == "system" and first["max_tokens"] == q.max_tokens
+    image_part, text_part = first["messages"][1]["content"]
+    head, data = image_part["image_url"]["url"].split(",", 1)
+    assert head == "data:image/jpeg;base64" and Image.open(io.BytesIO(base64.b64decode(data))).size == (32, 24)
+    assert text_part["text"] == ('The person said: "give me the cup"\nThe dialogue so far:\nrobot: the red one?\n'
+                                 'person: yes\nYour next question:')
+    assert clean_question("\n  Question: which one, the big bowl?  ") == "which one, the big bowl?"
+    with pytest.raises(ValueError, match="image-capable"):
+        LLMQuestioner(CountingLLM())
 
 
 # ------------------------------------------------------------------------------------------------------

@@ -87,7 +87,7 @@ def _half_split(w: np.ndarray, n_heads: int, head_dim: int) -> np.ndarray:
 
 
 def read_params(reader, cfg: LlamaConfig, path: str = "", dtype=np.float32) -> dict[str, Any]:
-    """Dequantized weights in llama.py's layout ([in, out] matrices, fused QKV and gate/up)."""
+    """Dequantized weights in llama.py's layout ([out, in] matrices, fused QKV and gate/up)."""
     import gguf
 
     tensors = {t.name: t for t in reader.tensors}
@@ -113,11 +113,11 @@ def read_params(reader, cfg: LlamaConfig, path: str = "", dtype=np.float32) -> d
         gate, up = get(p + "ffn_gate.weight", (F, d)), get(p + "ffn_up.weight", (F, d))
         layers.append({
             "attn_norm": get(p + "attn_norm.weight", (d,)).astype(dtype),
-            "wqkv": np.ascontiguousarray(np.concatenate([wq, wk, wv], axis=0).T, dtype=dtype),
-            "wo": np.ascontiguousarray(get(p + "attn_output.weight", (d, H * D)).T, dtype=dtype),
+            "wqkv": np.concatenate([wq, wk, wv], axis=0).astype(dtype),
+            "wo": get(p + "attn_output.weight", (d, H * D)).astype(dtype),
             "ffn_norm": get(p + "ffn_norm.weight", (d,)).astype(dtype),
-            "w_gate_up": np.ascontiguousarray(np.concatenate([gate, up], axis=0).T, dtype=dtype),
-            "w_down": np.ascontiguousarray(get(p + "ffn_down.weight", (d, F)).T, dtype=dtype),
+            "w_gate_up": np.concatenate([gate, up], axis=0).astype(dtype),
+            "w_down": get(p + "ffn_down.weight", (d, F)).astype(dtype),
         })
     params = {
         "embed": get("token_embd.weight", (cfg.vocab_size, d)).astype(dtype),
@@ -126,7 +126,7 @@ def read_params(reader, cfg: LlamaConfig, path: str = "", dtype=np.float32) -> d
         "output": None,
     }
     if "output.weight" in tensors:  # untied output projection
-        params["output"] = np.ascontiguousarray(get("output.weight", (cfg.vocab_size, d)).T, dtype=dtype)
+        params["output"] = get("output.weight", (cfg.vocab_size, d)).astype(dtype)
     unknown = sorted(set(tensors) - used)
     if unknown:
         raise ValueError(f"GGUF tensors {unknown[:5]} are not part of a plain Llama ({path})")

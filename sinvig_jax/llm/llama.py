@@ -7,8 +7,9 @@ functions of `(params, config, ...)` rather than a Flax module with its own init
     cache = prefill(params, cfg, tokens, positions, valid, cache_len=S)   # K/V of T tokens in S slots
     logits, cache = decode_step(params, cfg, ids, positions, slot, cache) # one token per row
 
-Layout (chosen for XLA:CPU): matrices are [in, out] so every projection is `x @ w`; Q, K and V are one
-fused matrix, gate and up another. Q and K columns are stored per head in "half-split" order (all even
+Layout (chosen for XLA:CPU): matrices are [out, in] as GGUF stores them (XLA:CPU's dot ran ~10% faster
+with it than with [in, out] in a decode step on 2 cores); Q, K and V are one fused matrix, gate and up
+another. Q and K columns are stored per head in "half-split" order (all even
 dims of a head, then all odd ones) so RoPE rotates dim i with dim i + head_dim / 2; GGUF files store them
 for llama.cpp's rotation of adjacent pairs (2i, 2i + 1), and the loader reorders them (a permutation of a
 head's dims applied to both Q and K leaves q . k unchanged, so this is the same model). The K/V cache holds
@@ -54,6 +55,11 @@ class LlamaConfig:
             raise ValueError(f"RoPE needs an even head dim, got {self.head_dim}")
 
 
+def linear(x: jax.Array, w: jax.Array) -> jax.Array:
+    """x [..., in] times w [out, in] transposed (GGUF's and XNNPACK's layout of a projection)."""
+    return jnp.einsum("...i,oi->...o", x, w)
+
+
 def rms_norm(x: jax.Array, w: jax.Array, eps: float) -> jax.Array:
     return x * jax.lax.rsqrt(jnp.mean(x * x, axis=-1, keepdims=True) + eps) * w
 
@@ -72,7 +78,7 @@ def _qkv(layer: Params, cfg: LlamaConfig, x: jax.Array, positions: jax.Array):
     """Normed input -> q [B, T, H, D], k and v [B, T, Hkv, D], RoPE applied to q and k."""
     B, T, _ = x.shape
     H, Hkv, D = cfg.n_heads, cfg.n_kv_heads, cfg.head_dim
-    qkv = rms_norm(x, layer["attn_norm"], cfg.norm_eps) @ layer["wqkv"]
+    qkv = linear(rms_norm(x, layer["attn_norm"], cfg.norm_eps), layer["wqkv"])
     q = qkv[..., : H * D].reshape(B, T, H, D)
     k = qkv[..., H * D : (H + Hkv) * D].reshape(B, T, Hkv, D)
     v = qkv[..., (H + Hkv) * D :].reshape(B, T, Hkv, D)
@@ -92,9 +98,9 @@ def _attend(cfg: LlamaConfig, q: jax.Array, k: jax.Array, v: jax.Array, mask: ja
 
 
 def _ffn(layer: Params, cfg: LlamaConfig, x: jax.Array) -> jax.Array:
-    gate_up = rms_norm(x, layer["ffn_norm"], cfg.norm_eps) @ layer["w_gate_up"]
+    gate_up = linear(rms_norm(x, layer["ffn_norm"], cfg.norm_eps), layer["w_gate_up"])
     gate, up = gate_up[..., : cfg.ffn_dim], gate_up[..., cfg.ffn_dim :]
-    return (jax.nn.silu(gate) * up) @ layer["w_down"]
+    return linear(jax.nn.silu(gate) * up, layer["w_down"])
 
 
 def embed(params: Params, tokens: jax.Array) -> jax.Array:
@@ -104,9 +110,7 @@ def embed(params: Params, tokens: jax.Array) -> jax.Array:
 def logits_of(params: Params, cfg: LlamaConfig, x: jax.Array) -> jax.Array:
     """Final norm and output projection (the embedding, transposed, when the file ties them)."""
     x = rms_norm(x, params["final_norm"], cfg.norm_eps)
-    if params.get("output") is not None:
-        return x @ params["output"]
-    return jnp.einsum("...d,vd->...v", x, params["embed"])
+    return linear(x, params["embed"] if params.get("output") is None else params["output"])
 
 
 def _heads_first(x: jax.Array) -> jax.Array:
@@ -134,7 +138,7 @@ def _prompt_pass(params: Params, cfg: LlamaConfig, tokens: jax.Array, positions:
     for layer in params["layers"]:
         q, k, v = _qkv(layer, cfg, x, positions)
         k, v = _heads_first(k), _heads_first(v)
-        x = x + _attend(cfg, q, k, v, mask) @ layer["wo"]
+        x = x + linear(_attend(cfg, q, k, v, mask), layer["wo"])
         x = x + _ffn(layer, cfg, x)
         kvs.append((k, v))
     return x, kvs
@@ -169,7 +173,7 @@ def decode_step(params: Params, cfg: LlamaConfig, ids: jax.Array, positions: jax
         q, k, v = _qkv(layer, cfg, x, pos)
         k_cache = jax.lax.dynamic_update_slice_in_dim(k_cache, _heads_first(k).astype(k_cache.dtype), slot, axis=2)
         v_cache = jax.lax.dynamic_update_slice_in_dim(v_cache, _heads_first(v).astype(v_cache.dtype), slot, axis=2)
-        x = x + _attend(cfg, q, k_cache, v_cache, mask) @ layer["wo"]
+        x = x + linear(_attend(cfg, q, k_cache, v_cache, mask), layer["wo"])
         x = x + _ffn(layer, cfg, x)
         new_k.append(k_cache)
         new_v.append(v_cache)

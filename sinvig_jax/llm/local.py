@@ -6,7 +6,7 @@
 One call renders every prompt with the model's ChatML template, sorts them by length and splits them into
 chunks of at most `max_batch`; each chunk is left-padded to a bucketed shape (rows, prompt length and
 `max_tokens` each rounded up to a power of two, so a run compiles a handful of programs, never one per
-call) and goes through two jitted programs:
+call; prompt lengths and rows also take 1.5x powers of two, `bucket`) and goes through two jitted programs:
 
 - prefill: every prompt token but the last through all layers at once, filling the K/V cache;
 - decode: one `lax.while_loop` (`sinvig_jax.decoding.greedy`) that feeds each row's last prompt token at
@@ -39,10 +39,17 @@ _MIN_PROMPT_BUCKET = 16
 _MIN_TOKENS_BUCKET = 8
 
 
-def bucket(n: int, minimum: int = 1, maximum: int | None = None) -> int:
-    """The smallest power of two >= max(n, minimum), capped at `maximum` (which must still hold n)."""
-    b = max(minimum, 1 << max(0, int(n) - 1).bit_length())
-    return b if maximum is None else max(min(b, maximum), n)
+def bucket(n: int, minimum: int = 1, maximum: int | None = None, *, fine: bool = True) -> int:
+    """The smallest bucket >= max(n, minimum), capped at `maximum` (which must still hold n).
+
+    Buckets are powers of two and, when `fine`, also 1.5x powers of two (16, 24, 32, 48, 64, 96, ...), so a
+    padded shape wastes at most a third instead of a half while a run still compiles a handful of shapes.
+    """
+    n = max(int(n), int(minimum), 1)
+    b = 1 << (n - 1).bit_length()
+    if fine and b >= 4 and 3 * b // 4 >= n:
+        b = 3 * b // 4
+    return b if maximum is None else max(min(b, maximum), int(n))
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "cache_len"))
@@ -148,7 +155,7 @@ class LocalLLM(LLM):
         n = len(prompts)
         rows = bucket(n, maximum=self.max_batch)
         P = bucket(max(len(p) for p in prompts), _MIN_PROMPT_BUCKET)
-        M = bucket(max_tokens, _MIN_TOKENS_BUCKET)
+        M = bucket(max_tokens, _MIN_TOKENS_BUCKET, fine=False)  # max_tokens is traced: coarse is cheap
         prompts = prompts + [prompts[0]] * (rows - n)  # filler rows copy row 0, so they end when it does
         lengths = np.array([len(p) for p in prompts], np.int32)
         tokens = np.zeros((rows, P), np.int32)
