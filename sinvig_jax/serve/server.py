@@ -47,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max_queue", type=int, default=1024, help="queued queries beyond which requests get 503")
     p.add_argument("--batch_buckets", default=None, help="comma-separated batch sizes to pad to (default: powers "
                    "of two up to --max_batch); fewer buckets compile faster and pad more")
+    p.add_argument("--text_buckets", default=None, help="comma-separated encoder-text lengths to pad to, ending at "
+                   "the model's max_enc_text_len (default: agent.length_buckets)")
     p.add_argument("--warmup", default="all", choices=["all", "single", "none"],
                    help="compile every batch x text bucket at load (all), batch 1 only (single), or nothing")
     p.add_argument("--compile_cache", default=None, help="persistent compilation cache directory "
@@ -85,6 +87,8 @@ def load_agent(a: argparse.Namespace):
         if not buckets or buckets[0] < 1:
             raise cli.UserError(f"--batch_buckets {a.batch_buckets!r}: give positive batch sizes")
         options.update(batch_buckets=buckets, max_batch=buckets[-1])
+    if a.text_buckets:
+        options["enc_buckets"] = sorted({int(n) for n in a.text_buckets.split(",") if n.strip()})
     check_sources(a)
     if a.checkpoint:
         return Agent.load(a.checkpoint, tokenizer_path=a.tokenizer, which=a.which, weights=a.weights, **options)
