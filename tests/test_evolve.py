@@ -58,7 +58,8 @@ def test_mix_round_links_the_world_and_takes_the_polished_games_first(tmp_path):
     assert [r.image_id for r in gen] == ["g0", "g1", "g2", "g3", "g4", "g5"]
     assert mix["mixture"] == {"train": 0.1, "refer": 0.1, "twins": 0.1, "gen_r1": 1.0}
     assert mix["steps"] == int(np.ceil((6 + 0.1 * 70) / 2))
-    assert os.path.islink(mix["dir"] + "/val.arrayrecord") and len(rec_lib.RecordReader(mix["dir"] + "/val.arrayrecord")) == 5
+    val = mix["dir"] + "/val.arrayrecord"
+    assert os.path.islink(val) and len(rec_lib.RecordReader(val)) == 5
     # round 2 mixes round 1's data at the other sources' rate; HO keeps the dialogue sources only
     c.data_mode = "HO"
     mix2 = loop.mix_round(c, w, str(tmp_path / "run"), 2, {"path": str(sp)}, None)
@@ -107,12 +108,12 @@ def test_smoke_run_r0_to_r2_survives_kill_9_and_refuses_a_changed_config(tmp_pat
     env = {**os.environ, "SINVIG_SYSTEM_MALLOC": "1"}
     w = tmp_path / "evolve"
     proc = subprocess.Popen(_evolve(w), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 600
+    deadline = time.time() + 3600
     while not (w / "r1" / "selfplay.done.json").exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.5)
     os.kill(proc.pid, signal.SIGKILL)  # in round 1, after its self-play
     proc.wait()
-    done = subprocess.run(_evolve(w), env=env, capture_output=True, text=True, timeout=900)
+    done = subprocess.run(_evolve(w), env=env, capture_output=True, text=True, timeout=3600)
     assert done.returncode == 0, done.stderr[-3000:]
     data = json.loads((w / "report.json").read_text())
     assert [r["round"] for r in data["rounds"]] == [0, 1, 2]

@@ -53,7 +53,9 @@ def round_row(workdir: str, k: int) -> dict[str, Any] | None:
         row["hri_formal"] = row["hri_per_style"].get("formal")
     if cv:
         entries = cv.get("crossval", {}).get("entries", [])
-        row["crossval"] = [{"label": e["label"], "ivg": _sr(e.get("ivg"))} for e in entries]
+        labels = (f"Questioner + Guesser R{k}, Oracle R0", f"Questioner + Guesser R0, Oracle R{k}")  # loop.run_eval
+        row["crossval"] = [{"label": labels[i] if i < len(labels) else e["label"], "ivg": _sr(e.get("ivg"))}
+                           for i, e in enumerate(entries)]
     stages = {}
     for name in ("selfplay", "polish", "mix", "train", "eval"):
         d = _load(os.path.join(rd, f"{name}.done.json"))
@@ -77,13 +79,19 @@ def _pct(x: float | None) -> str:
     return "" if x is None else f"{100 * x:.1f}"
 
 
+def _text_cell(m: dict | None) -> str:
+    if not m:
+        return ""
+    cider = f"{m['CIDEr']:.3f}" if m.get("CIDEr") is not None else "-"
+    return f"{cider} / {_pct(m.get('R@1'))}"
+
+
 def markdown(rows: list[dict[str, Any]], config_note: str) -> str:
     lines = ["# Self-evolution report", "", config_note, "",
              "| round | " + " | ".join(t for _, t in HEADLINE) + " | MT-VQG CIDEr / R@1 | MT-VQA CIDEr / R@1 |",
              "|---|" + "---|" * (len(HEADLINE) + 2)]
     for r in rows:
-        text = [f"{(r.get(m) or {}).get('CIDEr', float('nan')):.3f} / {_pct((r.get(m) or {}).get('R@1'))}"
-                if r.get(m) else "" for m in ("mt_vqg", "mt_vqa")]
+        text = [_text_cell(r.get(m)) for m in ("mt_vqg", "mt_vqa")]
         lines.append(f"| R{r['round']} | " + " | ".join(_pct(r.get(k)) for k, _ in HEADLINE) + " | "
                      + " | ".join(text) + " |")
     lines += ["", "## HRI bench by subset and style", "", "| round | subsets | styles |", "|---|---|---|"]
@@ -107,7 +115,8 @@ def markdown(rows: list[dict[str, Any]], config_note: str) -> str:
                      + (f"{_pct(po.get('enriched'))} / {_pct(po.get('simplified'))}, {_pct(po.get('games_polished'))}"
                         if po else "") + f" | {da.get('generated', '')} | {da.get('steps', '')} | "
                      + " / ".join(str(w.get(n, "")) for n in ("selfplay", "polish", "mix", "train", "eval")) + " |")
-    rej = [(r["round"], v, why) for r in rows for v, why in ((r.get("polish") or {}).get("rejections") or {}).items()]
+    rej = [(r["round"], v, why) for r in rows
+           for v, why in ((r.get("polish") or {}).get("rejections") or {}).items() if why]
     if rej:
         lines += ["", "## Polishing rejections", "", "| round | variant | reasons (count) |", "|---|---|---|"]
         lines += [f"| R{k} | {v} | " + ", ".join(f"{a} {n}" for a, n in why.items()) + " |" for k, v, why in rej]
