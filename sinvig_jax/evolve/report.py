@@ -138,6 +138,7 @@ def plot(rows: list[dict[str, Any]], path: str) -> None:
     ax.set_xticks(xs, [f"R{x}" for x in xs])
     ax.set_xlabel("round")
     ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 100)
     ax.set_title("Self-evolution by round")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
