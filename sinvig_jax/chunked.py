@@ -30,6 +30,7 @@ class ChunkedRunError(ValueError):
 
 def write_json(path: str, obj: Any) -> None:
     """Writes `obj` as JSON atomically (temp file, fsync, rename)."""
+    rec_lib.remove_stale_temps(path)  # a killed writer's temp file of it
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "w", encoding="utf-8") as f:
         json.dump(obj, f, indent=1, sort_keys=True)

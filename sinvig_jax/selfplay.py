@@ -31,7 +31,6 @@ merged file is what a training round mixes in: `--config.data.mixture.<name>=1.0
 from __future__ import annotations
 
 import argparse
-import glob
 import json
 import logging
 import os
@@ -42,11 +41,11 @@ from typing import Any
 import numpy as np
 
 from data_pipelines import records as rec_lib
-from sinvig_jax import cli
+from sinvig_jax import chunked, cli
 
 log = logging.getLogger("sinvig_jax.selfplay")
 
-RUN_FILE, SUMMARY_FILE, PARTS_DIR = "run.json", "summary.json", "parts"
+SUMMARY_FILE = "summary.json"
 ROLES = ("questioner", "guesser", "oracle", "stopper", "captioner")
 
 
@@ -136,56 +135,13 @@ def play_chunk(engine, captioner, pool: Sequence[rec_lib.Record], indices: Seque
 # -- files ------------------------------------------------------------------------------------------
 
 
-def _write_json(path: str, obj: Any) -> None:
-    rec_lib.remove_stale_temps(path)  # a killed run's temp file of it
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def part_stem(out: str, name: str, shard: int, num_shards: int, chunk: int) -> str:
-    return os.path.join(out, PARTS_DIR, f"{name}-s{shard:03d}of{num_shards:03d}-c{chunk:06d}")
-
-
-def shard_chunks(n_pool: int, shard: int, num_shards: int, chunk: int) -> list[list[int]]:
-    """The pool indices of each chunk of one shard: records shard, shard + num_shards, ... in chunks."""
-    mine = list(range(shard, n_pool, num_shards))
-    return [mine[s:s + chunk] for s in range(0, len(mine), chunk)]
-
-
-def check_run(out: str, run: dict[str, Any]) -> None:
-    """Writes OUT/run.json, or checks that an existing one has the same settings (names the others)."""
-    path = os.path.join(out, RUN_FILE)
-    if os.path.exists(path):
-        with open(path) as f:
-            old = json.load(f)
-        diff = sorted(k for k in set(old) | set(run) if old.get(k) != run.get(k))
-        if diff:
-            raise SelfPlayError(f"{path} was written with other settings: "
-                                + "; ".join(f"{k}: {old.get(k)!r} there, {run.get(k)!r} now" for k in diff)
-                                + ". Use another --out, or the same settings to resume.")
-    else:
-        os.makedirs(out, exist_ok=True)
-        _write_json(path, run)
-    os.makedirs(os.path.join(out, PARTS_DIR), exist_ok=True)
+    return chunked.part_stem(out, name, shard, num_shards, chunk)
 
 
 def summarize_parts(out: str) -> dict[str, Any]:
     """The counts over every published chunk of OUT (all shards), and OUT/summary.json."""
-    with open(os.path.join(out, RUN_FILE)) as f:
-        run = json.load(f)
-    total: dict[str, float] = {}
-    chunks = 0
-    for p in sorted(glob.glob(os.path.join(out, PARTS_DIR, f"{run['name']}-s*.json"))):
-        if not os.path.exists(p[:-len(".json")] + ".arrayrecord"):
-            continue  # counts of a chunk whose records were never published: it will be replayed
-        with open(p) as f:
-            for k, v in json.load(f).items():
-                total[k] = total.get(k, 0) + v
-        chunks += 1
+    run, chunks, total = chunked.sum_parts(out)
     games = total.get("games", 0)
     s = {"name": run["name"], "chunks_done": chunks, "chunks_total": run["chunks_total"], **total,
          "keep_rate": total.get("kept", 0) / games if games else 0.0,
@@ -194,32 +150,14 @@ def summarize_parts(out: str) -> dict[str, Any]:
          "mean_iou": total.get("iou_sum", 0.0) / games if games else 0.0,
          "stopped_by_predictor": total.get("stopped_by_predictor", 0) / games if games else 0.0}
     s.pop("iou_sum", None)
-    _write_json(os.path.join(out, SUMMARY_FILE), s)
+    chunked.write_json(os.path.join(out, SUMMARY_FILE), s)
     return s
 
 
 def merge(out: str) -> tuple[str, int]:
     """Writes OUT/<name>.arrayrecord from every chunk of every shard (shard-major, chunk order), once all
     are published; raises SelfPlayError naming the missing ones otherwise."""
-    path = os.path.join(out, RUN_FILE)
-    if not os.path.exists(path):
-        raise SelfPlayError(f"{out} holds no self-play run ({RUN_FILE} missing)")
-    with open(path) as f:
-        run = json.load(f)
-    name, n = run["name"], int(run["num_shards"])
-    stems = [part_stem(out, name, s, n, c) for s in range(n)
-             for c in range(len(shard_chunks(run["pool_records"], s, n, run["chunk"])))]
-    missing = [os.path.basename(s) for s in stems if not os.path.exists(s + ".arrayrecord")]
-    if missing:
-        raise SelfPlayError(f"cannot merge {out}: {len(missing)} of {len(stems)} chunks are not done yet "
-                            f"({', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''}); run the shards first")
-
-    def every():
-        for s in stems:
-            yield from rec_lib.read_records(s + ".arrayrecord")
-
-    target = os.path.join(out, f"{name}.arrayrecord")
-    return target, rec_lib.write_records(target, every())
+    return chunked.merge(out, SelfPlayError)
 
 
 # -- the run ----------------------------------------------------------------------------------------
@@ -267,10 +205,9 @@ def run(args) -> dict[str, Any]:
                 "chunk": args.chunk, "num_shards": args.num_shards, "roles": roles, "caption": not args.no_caption,
                 "max_turns": engine.max_turns, "stop_threshold": engine.stop_threshold,
                 "beam_size": agents["questioner"].beam_size,
-                "chunks_total": sum(len(shard_chunks(n_pool, s, args.num_shards, args.chunk))
-                                    for s in range(args.num_shards))}
-    check_run(args.out, run_info)
-    chunks = shard_chunks(n_pool, args.shard, args.num_shards, args.chunk)
+                "chunks_total": chunked.chunks_total(n_pool, args.num_shards, args.chunk)}
+    chunked.check_run(args.out, run_info, SelfPlayError)
+    chunks = chunked.shard_chunks(n_pool, args.shard, args.num_shards, args.chunk)
     todo = [c for c in range(len(chunks))
             if not os.path.exists(part_stem(args.out, name, args.shard, args.num_shards, c) + ".arrayrecord")]
     log.info("shard %d/%d: %d pool records in %d chunks, %d already done", args.shard, args.num_shards,
@@ -289,9 +226,7 @@ def run(args) -> dict[str, Any]:
             pool = [reader[i] for i in idx]
             records, counts = play_chunk(engine, None if args.no_caption else agents["captioner"], pool, idx,
                                          settings, roles)
-            stem = part_stem(args.out, name, args.shard, args.num_shards, c)
-            _write_json(stem + ".json", counts)  # counts first: a chunk is done once its records exist
-            rec_lib.write_records(stem + ".arrayrecord", records)
+            chunked.publish(part_stem(args.out, name, args.shard, args.num_shards, c), counts, records)
             played, kept = played + counts["games"], kept + counts["kept"]
             games = max(counts["games"], 1)
             writer.write(before + played, {"selfplay/keep_rate": counts["kept"] / games,

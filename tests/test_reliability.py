@@ -207,10 +207,10 @@ def test_stale_temp_files_of_killed_writers_are_removed(tmp_path):
         p.write_bytes(b"partial")
     rec_lib.write_records(path, [])
     assert sorted(os.listdir(tmp_path)) == sorted([path.name, live.name, other.name])
-    from sinvig_jax import selfplay
+    from sinvig_jax import chunked
 
     (tmp_path / f"run.json.tmp-{dead.pid}").write_text("{")
-    selfplay._write_json(str(tmp_path / "run.json"), {"a": 1})
+    chunked.write_json(str(tmp_path / "run.json"), {"a": 1})
     assert not (tmp_path / f"run.json.tmp-{dead.pid}").exists()
 
 
