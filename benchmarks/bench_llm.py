@@ -9,7 +9,8 @@ length), decoded greedily for exactly --new_tokens tokens (EOS ignored, so every
 work per row). Every shape is run once untimed first (compiles), then --reps times; the fastest run is
 reported. "tok/s" counts generated tokens over the whole call (prefill + decode); "decode tok/s" over the
 decode loop alone; "prefill" is the one batched pass over the prompts, "per step" the decode loop's time
-per generated token position. The header gives the load average: the CPU may be shared with other jobs.
+per generated token position; "CPU s" is the process's CPU time for the call (both cores), a figure that
+other jobs on a shared machine disturb less than wall time. The header gives the load average.
 """
 
 from __future__ import annotations
@@ -65,8 +66,9 @@ def main(argv=None) -> int:
     print(f"# {llm.name} on {jax.devices()[0].platform}, {os.cpu_count()} CPUs ({platform.processor() or '?'}), "
           f"load average {os.getloadavg()[0]:.2f}; model load {load_s:.1f} s")
     print(f"# prompts {args.prompt_tokens} tokens, {args.new_tokens} new tokens, greedy, best of {args.reps}\n")
-    print("| batch | call s | prefill s | decode s | per step ms | tok/s | decode tok/s | prefill tok/s | x batch 1 |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| batch | call s | CPU s | prefill s | decode s | per step ms | tok/s | decode tok/s | prefill tok/s "
+          "| x batch 1 | decode x batch 1 |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     rows, base = [], None
     for b in [int(x) for x in args.batches.split(",")]:
         batch = prompts(llm, b, args.prompt_tokens)
@@ -75,24 +77,27 @@ def main(argv=None) -> int:
         compile_s = time.perf_counter() - t
         best = None
         for _ in range(args.reps):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             outs = llm.generate(batch, max_tokens=args.new_tokens, stop_at_eos=False)
-            wall = time.perf_counter() - t
+            wall, cpu = time.perf_counter() - t, time.process_time() - c
             if best is None or wall < best[0]:
-                best = (wall, dict(llm.last_timing))
-        wall, timing = best
+                best = (wall, cpu, dict(llm.last_timing))
+        wall, cpu, timing = best
         new = sum(len(o) for o in outs)
         assert new == b * args.new_tokens, new
-        row = {"batch": b, "call_s": wall, "prefill_s": timing["prefill_s"], "decode_s": timing["decode_s"],
+        row = {"batch": b, "call_s": wall, "cpu_s": cpu, "prefill_s": timing["prefill_s"],
+               "decode_s": timing["decode_s"],
                "step_ms": 1000 * timing["decode_s"] / args.new_tokens, "tok_s": new / wall,
                "decode_tok_s": new / timing["decode_s"], "prefill_tok_s": b * args.prompt_tokens / timing["prefill_s"],
                "first_call_s": compile_s, "load": os.getloadavg()[0]}
-        base = base or row["tok_s"]
-        row["speedup"] = row["tok_s"] / base
+        base = base or row
+        row["speedup"] = row["tok_s"] / base["tok_s"]
+        row["decode_speedup"] = row["decode_tok_s"] / base["decode_tok_s"]
         rows.append(row)
-        print(f"| {b} | {wall:.2f} | {row['prefill_s']:.2f} | {row['decode_s']:.2f} | {row['step_ms']:.0f} | "
-              f"{row['tok_s']:.1f} | {row['decode_tok_s']:.1f} | {row['prefill_tok_s']:.0f} | {row['speedup']:.1f} |",
-              flush=True)
+        print(f"| {b} | {wall:.2f} | {cpu:.2f} | {row['prefill_s']:.2f} | {row['decode_s']:.2f} | "
+              f"{row['step_ms']:.0f} | "
+              f"{row['tok_s']:.1f} | {row['decode_tok_s']:.1f} | {row['prefill_tok_s']:.0f} | {row['speedup']:.1f} | "
+              f"{row['decode_speedup']:.1f} |", flush=True)
     print(f"\n# load average at the end {os.getloadavg()[0]:.2f}")
     if args.json:
         with open(args.json + ".tmp", "w") as f:

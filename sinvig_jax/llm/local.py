@@ -1,6 +1,6 @@
 """The offline backend: a Llama GGUF model run in process by JAX, batched, jitted and KV-cached.
 
-    llm = LocalLLM(path, max_batch=32)                 # or sinvig_jax.llm.make("local")
+    llm = LocalLLM(path, max_batch=64)                 # or sinvig_jax.llm.make("local")
     texts = llm.complete(prompts, max_tokens=128)     # ChatML prompts, greedy at temperature 0
 
 One call renders every prompt with the model's ChatML template, sorts them by length and splits them into
@@ -85,7 +85,8 @@ def _decode(params, cache, max_tokens, temperature, key, *, cfg: llama.LlamaConf
 class LocalLLM(LLM):
     """A Llama GGUF model (ChatML) in JAX on the default device.
 
-    Options: `max_batch` (rows per jitted call; larger requests are split), `truncate` ("error": a prompt
+    Options: `max_batch` (rows per jitted call; larger requests are split; 64 rows decode a step in about the
+    time of 32 on a 2-core CPU, as XLA's matmuls are far from peak at 32 rows), `truncate` ("error": a prompt
     that does not fit the context with its max_tokens raises ValueError; "left": its oldest tokens are
     dropped), `dtype` of weights and activations ("float32"; "bfloat16" halves memory but is slower on
     CPUs without bf16 units).
@@ -93,7 +94,7 @@ class LocalLLM(LLM):
 
     accepts_images = False
 
-    def __init__(self, path: str, *, max_batch: int = 32, truncate: str = "error", dtype: str = "float32"):
+    def __init__(self, path: str, *, max_batch: int = 64, truncate: str = "error", dtype: str = "float32"):
         if truncate not in ("error", "left"):
             raise ValueError(f"truncate must be 'error' or 'left', got {truncate!r}")
         if max_batch < 1:
@@ -105,7 +106,8 @@ class LocalLLM(LLM):
         self._dtype = jnp.dtype(dtype)
         self._params = jax.tree.map(lambda a: jnp.asarray(a, self._dtype), model.params)
         self._lock = threading.Lock()
-        #: seconds and token counts of the last `generate` call (prefill vs decode), for benchmarks and logs
+        #: wall and process CPU seconds of the last `generate` call (prefill vs decode, all chunks), its prompt
+        #: and generated token counts and number of chunks: for benchmarks and logs
         self.last_timing: dict[str, float] = {}
 
     def complete(self, prompts: Sequence[Prompt], *, max_tokens: int = 256, temperature: float = 0.0,
@@ -124,7 +126,8 @@ class LocalLLM(LLM):
         prompts = [self._fit(list(p), max_tokens, i) for i, p in enumerate(prompt_ids)]
         order = sorted(range(len(prompts)), key=lambda i: len(prompts[i]))  # similar lengths share a chunk
         outs: list[list[int]] = [[] for _ in prompts]
-        timing = {"prefill_s": 0.0, "decode_s": 0.0, "prompt_tokens": 0, "new_tokens": 0, "calls": 0}
+        timing = {"prefill_s": 0.0, "decode_s": 0.0, "prefill_cpu_s": 0.0, "decode_cpu_s": 0.0, "prompt_tokens": 0,
+                  "new_tokens": 0, "calls": 0}
         with self._lock:
             for start in range(0, len(order), self.max_batch):
                 chunk = order[start : start + self.max_batch]
@@ -166,11 +169,11 @@ class LocalLLM(LLM):
         positions = np.maximum(slots - start[:, None], 0).astype(np.int32)
         valid = slots >= start[:, None]
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         kv = _prefill(self._params, tokens[:, :-1], positions[:, :-1], valid[:, :-1], cfg=self.config,
                       cache_len=P + M)
         jax.block_until_ready(kv)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         cache = {**kv, "start": jnp.asarray(start), "last": jnp.asarray(tokens[:, -1]),
                  "length": jnp.asarray(lengths)}
         eos = self.tokenizer.eos_id if stop_at_eos else -1
@@ -178,7 +181,7 @@ class LocalLLM(LLM):
                       jax.random.PRNGKey(seed), cfg=self.config, prompt_len=P, max_len=M,
                       sampling=temperature > 0, eos_id=eos, bos_id=self.tokenizer.im_start)
         out = np.asarray(out)
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
 
         results = []
         for row in out[:n]:
@@ -189,6 +192,8 @@ class LocalLLM(LLM):
             results.append(row.tolist())
         timing["prefill_s"] += t1 - t0
         timing["decode_s"] += t2 - t1
+        timing["prefill_cpu_s"] += c1 - c0
+        timing["decode_cpu_s"] += c2 - c1
         timing["prompt_tokens"] += int(lengths[:n].sum())
         timing["new_tokens"] += sum(len(r) for r in results)
         timing["calls"] += 1
