@@ -88,3 +88,24 @@ def simplify(dialogue: str, num_lines: int) -> list[Message]:
 
 def bullet_list(items: Sequence[str]) -> str:
     return "\n".join(f"- {s}" for s in items)
+
+
+class IdentityLLM:
+    """Not an LLM: every rewrite is the prompt's dialogue unchanged, key points and scenarios are empty.
+
+    A control for the loop (polishing that changes nothing, through the same filter) and the smoke
+    runs' backend; `--llm identity`."""
+
+    name = "identity"
+    accepts_images = False
+
+    def complete(self, prompts: Sequence[Sequence[Message]], *, max_tokens: int = 256, temperature: float = 0.0,
+                 seed: int = 0) -> list[str]:
+        out = []
+        for p in prompts:
+            user = p[-1]["content"]
+            out.append(user.split("Dialogue:\n", 1)[1].split("\n\n", 1)[0] if "Dialogue:\n" in user else "")
+        return out
+
+    def close(self) -> None:
+        pass
