@@ -333,11 +333,23 @@ def run_round(config, workdir: str, world: dict, k: int, previous: str, r0: str,
     return ckpt
 
 
+def _import_stages() -> None:
+    """Imports every stage's code up front: a broken install fails now, not hours into a run."""
+    import sinvig_jax.evaluate  # noqa: F401
+    import sinvig_jax.evaluators.dialogue_text  # noqa: F401
+    import sinvig_jax.evaluators.games  # noqa: F401
+    import sinvig_jax.evaluators.grounding  # noqa: F401
+    import sinvig_jax.polish.__main__  # noqa: F401
+    import sinvig_jax.selfplay  # noqa: F401
+    import sinvig_jax.train  # noqa: F401
+
+
 def evolve(config: ml_collections.ConfigDict, workdir: str, *, hosts: Hosts = ONE_HOST,
            on_round: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Runs (or resumes) R0 .. R<config.rounds>; returns the report's data."""
     from sinvig_jax.evolve import report
 
+    _import_stages()
     if hosts.main:
         check_config(workdir, config)
     world = stage(workdir, "world", lambda: ensure_world(config, workdir), hosts=hosts)
