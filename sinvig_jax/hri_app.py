@@ -364,8 +364,10 @@ def build_ui(study: Study):
         conv = st["convs"][st["slot"]]
         who = f"Model {st['slot'] + 1} of 3"
         if conv.box is not None:
-            return f"**{who}** answered with a box (red). Correct it by typing, or go on to the next model."
-        return f"**{who}** asks: {conv.question}"
+            fixed = f" after {conv.corrections} correction{'s' * (conv.corrections > 1)}" if conv.corrections else ""
+            return (f"**{who}** answered with a box (red){fixed}. Correct it by typing, or go on to the next "
+                    "model.")
+        return f"**{who}** asks (question {len(conv.turns) + 1}): {conv.question}"
 
     def view(st, error: str = ""):
         """Everything the chat screen shows for state `st`."""

@@ -249,7 +249,7 @@ def test_cli_serves_random_weights_of_a_config(tmp_path, tokenizer):
                       f"    return tiny_inference_config({str(tokenizer.path)!r}, {tokenizer.vocab_size})\n")
     port = _free_port()
     cmd = [sys.executable, "-m", "sinvig_jax.serve", "--random_config", str(config), "--port", str(port),
-           "--max_batch", "2", "--warmup", "none",
+           "--batch_buckets", "1,2", "--text_buckets", "48,96", "--warmup", "none",
            "--log_level", "warning"]
     env = dict(os.environ, PYTHONPATH=ROOT)
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -260,7 +260,9 @@ def test_cli_serves_random_weights_of_a_config(tmp_path, tokenizer):
             assert proc.poll() is None, proc.stdout.read()
             assert time.monotonic() < deadline
             time.sleep(0.2)
-        assert c.info()["model"] == "random0" and c.info()["batching"]["max_batch"] == 2
+        info = c.info()
+    assert info["model"] == "random0" and info["batching"]["max_batch"] == 2
+    assert info["batching"]["batch_buckets"] == [1, 2] and info["batching"]["text_buckets"] == [48, 96]
         s = c.start(png(noise_image(32, 24)), REQUEST)
         assert s.action.kind in ("question", "box") and 0 <= s.action.p_yes <= 1
         s.close()
