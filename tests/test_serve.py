@@ -214,7 +214,6 @@ def test_api_key(batcher):
 def test_no_compile_after_warm_up(client):
     """The warm-up compiled every shape the service uses: dialogues at batch sizes 1..4 compile nothing."""
     compiles = []
-    import logging; logging.getLogger("x").warning("TEST START")
     jax.monitoring.register_event_duration_secs_listener(
         lambda event, secs, **kw: compiles.append(event) if "backend_compile" in event else None)
     images = [png(noise_image(26, 22, seed=40 + k)) for k in range(4)]
@@ -261,8 +260,8 @@ def test_cli_serves_random_weights_of_a_config(tmp_path, tokenizer):
             assert time.monotonic() < deadline
             time.sleep(0.2)
         info = c.info()
-    assert info["model"] == "random0" and info["batching"]["max_batch"] == 2
-    assert info["batching"]["batch_buckets"] == [1, 2] and info["batching"]["text_buckets"] == [48, 96]
+        assert info["model"] == "random0" and info["batching"]["max_batch"] == 2
+        assert info["batching"]["batch_buckets"] == [1, 2] and info["batching"]["text_buckets"] == [48, 96]
         s = c.start(png(noise_image(32, 24)), REQUEST)
         assert s.action.kind in ("question", "box") and 0 <= s.action.p_yes <= 1
         s.close()
