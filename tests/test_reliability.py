@@ -327,7 +327,8 @@ def _damaged_checkpoints(good: str, root) -> dict[str, str]:
     def copy(name: str) -> str:
         out[name] = str(root / name)
         shutil.copytree(good, out[name])
-        return os.path.join(out[name], "checkpoints", "1")
+        steps = [d for d in os.listdir(os.path.join(out[name], "checkpoints")) if d.isdigit()]
+        return os.path.join(out[name], "checkpoints", max(steps, key=int))  # the latest step, which load reads
 
     out["missing"] = str(root / "missing")
     out["empty"] = str(root / "empty")
