@@ -1,6 +1,8 @@
 """The HRI study app: the ranking rules with ties, one whole study through the Study logic into SQLite
 and its export (mean rank, win rates, success), and the same study in a real headless Chromium
-(Debian's, driven by Selenium) against the Gradio app on loopback, with a screenshot of each screen."""
+(Debian's, driven by Selenium) against the Gradio app on loopback, with a screenshot of each screen
+(marked slow: apt-get install -y chromium chromium-driver; pip install -e ".[test,demo]";
+python -m pytest -m slow tests/test_hri_app.py)."""
 
 import csv
 import json
@@ -114,9 +116,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # 37-46 s on the 2 shared cores (Gradio, Chromium and nine model turns)
 @pytest.mark.skipif(not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)),
-                    reason="Debian's chromium and chromium-driver are not installed (.ci/run installs them)")
+                    reason="needs Debian's chromium and chromium-driver (apt-get install -y chromium chromium-driver)")
 def test_whole_study_in_a_browser(tmp_path, agents):
+    pytest.importorskip("gradio")
+    pytest.importorskip("selenium")
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.common.by import By

@@ -407,11 +407,11 @@ def create_app(batcher: Batcher, limits: Limits | None = None, *, api_key: str |
                            "image")
         return b.astype(np.float32)
 
-    async def run(q: Query) -> Action:
+    async def run(q: Query, arrival=None) -> Action:
         if batcher.error is not None:
             raise ApiError(503, "not_ready", f"the model failed to warm up: {batcher.error}")
         try:
-            return await batcher.submit(q, limits.request_timeout_s)
+            return await batcher.submit(q, limits.request_timeout_s, arrival)
         except Overloaded as e:
             raise ApiError(503, "overloaded", str(e)) from e
         except TimeoutError as e:
@@ -444,11 +444,12 @@ def create_app(batcher: Batcher, limits: Limits | None = None, *, api_key: str |
             raise ApiError(404, "unknown_session", f"unknown or expired session {sid!r}")
         return s
 
-    async def act(s: Session, kind: str, turns: list[tuple[str, str]], stopped_by: str | None = None) -> Action:
+    async def act(s: Session, kind: str, turns: list[tuple[str, str]], stopped_by: str | None = None,
+                  arrival=None) -> Action:
         """One action of session `s` on the dialogue `turns`; the session changes only if it succeeds."""
         s.busy = True
         try:
-            a = await run(Query(kind, s.image, s.request, tuple(turns), s.features))
+            a = await run(Query(kind, s.image, s.request, tuple(turns), s.features), arrival)
         finally:
             s.busy = False
             s.last_used = time.monotonic()
@@ -490,15 +491,16 @@ def create_app(batcher: Batcher, limits: Limits | None = None, *, api_key: str |
               responses={200: {"model": SessionReply}}, openapi_extra=_body_doc(SessionStart, _FORM_IMAGE))
     async def start_session(request: Request):
         t0 = time.perf_counter()
-        fields = await payload(request, image=True)
-        req = text(fields.get("request"), "request")
-        if len(sessions) >= limits.max_sessions:
-            expire()
+        with batcher.arriving() as arrival:
+            fields = await payload(request, image=True)
+            req = text(fields.get("request"), "request")
             if len(sessions) >= limits.max_sessions:
-                raise ApiError(503, "too_many_sessions", f"{len(sessions)} sessions are open (max_sessions "
-                               f"{limits.max_sessions}); delete finished ones")
-        s = Session(secrets.token_hex(12), fields["image"], req)
-        a = await act(s, "step", [])
+                expire()
+                if len(sessions) >= limits.max_sessions:
+                    raise ApiError(503, "too_many_sessions", f"{len(sessions)} sessions are open (max_sessions "
+                                   f"{limits.max_sessions}); delete finished ones")
+            s = Session(secrets.token_hex(12), fields["image"], req)
+            a = await act(s, "step", [], arrival=arrival)
         sessions[s.id] = s
         metrics.sessions_started += 1
         return JSONResponse(session_json(s, t0, a))
@@ -514,17 +516,19 @@ def create_app(batcher: Batcher, limits: Limits | None = None, *, api_key: str |
     async def answer(session_id: str, request: Request):
         t0 = time.perf_counter()
         s = get_session(session_id)
-        fields = await payload(request, image=False)
-        said = text(fields.get("text"), "text")
-        if s.busy:
-            raise ApiError(409, "session_busy", f"session {session_id!r} is answering an earlier request")
-        if len(s.turns) >= limits.max_dialogue_turns:
-            raise ApiError(422, "too_many_turns", f"the dialogue has {len(s.turns)} turns, the limit "
-                           f"(max_dialogue_turns {limits.max_dialogue_turns}); start a new session")
-        if s.pending_question is not None:  # the answer to the agent's question: the next step
-            a = await act(s, "step", [*s.turns, (s.pending_question, said)])
-        else:  # after a box: online correction, the agent grounds again
-            a = await act(s, "ground", [*s.turns, (CORRECTION_QUESTION, said)], stopped_by="correction")
+        with batcher.arriving() as arrival:
+            fields = await payload(request, image=False)
+            said = text(fields.get("text"), "text")
+            if s.busy:
+                raise ApiError(409, "session_busy", f"session {session_id!r} is answering an earlier request")
+            if len(s.turns) >= limits.max_dialogue_turns:
+                raise ApiError(422, "too_many_turns", f"the dialogue has {len(s.turns)} turns, the limit "
+                               f"(max_dialogue_turns {limits.max_dialogue_turns}); start a new session")
+            if s.pending_question is not None:  # the answer to the agent's question: the next step
+                a = await act(s, "step", [*s.turns, (s.pending_question, said)], arrival=arrival)
+            else:  # after a box: online correction, the agent grounds again
+                a = await act(s, "ground", [*s.turns, (CORRECTION_QUESTION, said)], stopped_by="correction",
+                              arrival=arrival)
         return JSONResponse(session_json(s, t0, a))
 
     @app.delete("/v1/sessions/{session_id}", summary="End a session")
@@ -540,17 +544,19 @@ def create_app(batcher: Batcher, limits: Limits | None = None, *, api_key: str |
                                                       "previous_box": {"type": "string"}}))
     async def ground(request: Request):
         t0 = time.perf_counter()
-        fields = await payload(request, image=True)
-        image, req, turns = fields["image"], text(fields.get("request"), "request"), turns_of(fields.get("turns"))
-        if fields.get("previous_box") not in (None, ""):
-            box_of(fields["previous_box"], image)
-        correction = fields.get("correction")
-        if correction not in (None, ""):
-            turns.append((CORRECTION_QUESTION, text(correction, "correction")))
-            if len(turns) > limits.max_dialogue_turns:
-                raise ApiError(422, "too_many_turns", f"{len(turns)} turns with the correction; at most "
-                               f"{limits.max_dialogue_turns}")
-        a = await run(Query("ground", image, req, tuple(turns)))
+        with batcher.arriving() as arrival:
+            fields = await payload(request, image=True)
+            image, req = fields["image"], text(fields.get("request"), "request")
+            turns = turns_of(fields.get("turns"))
+            if fields.get("previous_box") not in (None, ""):
+                box_of(fields["previous_box"], image)
+            correction = fields.get("correction")
+            if correction not in (None, ""):
+                turns.append((CORRECTION_QUESTION, text(correction, "correction")))
+                if len(turns) > limits.max_dialogue_turns:
+                    raise ApiError(422, "too_many_turns", f"{len(turns)} turns with the correction; at most "
+                                   f"{limits.max_dialogue_turns}")
+            a = await run(Query("ground", image, req, tuple(turns)), arrival)
         out = {"action": action_json(a, "correction" if correction else None), "turns": [list(t) for t in turns],
                "image_size": [image.width, image.height], **timing(t0, a)}
         return JSONResponse(out)

@@ -5,7 +5,8 @@
     action = await batcher.submit(Query("step", image, request, turns))
 
 The worker takes the first query that arrives, gathers whatever else arrives within `max_wait_ms`
-(at most `max_batch` queries, from every HTTP session and one-shot call alike) and answers them all
+(at most `max_batch` queries, from every HTTP session and one-shot call alike; it waits only while a
+request is being read that will bring one, `arriving()`, so a lone client pays no wait) and answers them all
 with one batched call per role, as the self-play engine does for its games:
   1. image features of the queries that have none yet (one ResNet call; a session keeps its row),
   2. the stop predictor over every query (one call),
@@ -27,6 +28,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
+import contextlib
 import dataclasses
 import logging
 import queue
@@ -48,6 +50,17 @@ KINDS = ("step", "ground")
 
 def _gray(size: int) -> PreparedImage:
     return PreparedImage(Image.new("RGB", (size, size), (128, 128, 128)))
+
+
+class _Arrival:
+    def __init__(self, batcher: Batcher):
+        self.batcher, self.open = batcher, True
+
+    def done(self) -> None:
+        if self.open:
+            self.open = False
+            with self.batcher._arriving_lock:
+                self.batcher._arriving -= 1
 
 
 class Overloaded(RuntimeError):
@@ -104,6 +117,8 @@ class Batcher:
         self.warmup = warmup
         self._warmup_fn = warmup_fn
         self._placement = None
+        self._arriving = 0  # requests being read whose query is not queued yet (see arriving())
+        self._arriving_lock = threading.Lock()
         self._queue: queue.Queue[Query] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
@@ -143,18 +158,36 @@ class Batcher:
         return tuple(b for b in self.agent.batch_buckets if b <= bucket(self.max_batch, self.agent.batch_buckets))
 
     # -- submitting ------------------------------------------------------------------------------------
-    def submit_future(self, q: Query) -> concurrent.futures.Future:
-        if self._stopping.is_set():
-            raise RuntimeError("the model worker is stopped")
-        if self._queue.qsize() >= self.max_queue:
-            raise Overloaded(f"{self._queue.qsize()} queries are waiting (max_queue {self.max_queue}); retry later")
-        q.enqueued = time.perf_counter()
-        self._queue.put(q)
+    @contextlib.contextmanager
+    def arriving(self):
+        """Marks a request that is being read and will submit a query: while any is, the worker waits
+        (at most max_wait_ms) for its query to join the batch; with none it starts at once. The mark
+        ends when the query is queued (`submit(..., arrival=)`) or the block exits."""
+        arrival = _Arrival(self)
+        with self._arriving_lock:
+            self._arriving += 1
+        try:
+            yield arrival
+        finally:
+            arrival.done()
+
+    def submit_future(self, q: Query, arrival: _Arrival | None = None) -> concurrent.futures.Future:
+        try:
+            if self._stopping.is_set():
+                raise RuntimeError("the model worker is stopped")
+            if self._queue.qsize() >= self.max_queue:
+                raise Overloaded(f"{self._queue.qsize()} queries are waiting (max_queue {self.max_queue}); "
+                                 "retry later")
+            q.enqueued = time.perf_counter()
+            self._queue.put(q)
+        finally:
+            if arrival is not None:
+                arrival.done()
         return q.future
 
-    async def submit(self, q: Query, timeout: float | None = None) -> Action:
-        """The Action for `q`; asyncio.TimeoutError after `timeout` s (the query is then cancelled)."""
-        fut = asyncio.wrap_future(self.submit_future(q))
+    async def submit(self, q: Query, timeout: float | None = None, arrival: _Arrival | None = None) -> Action:
+        """The Action for `q`; TimeoutError after `timeout` s (the query is then cancelled)."""
+        fut = asyncio.wrap_future(self.submit_future(q, arrival))
         return await asyncio.wait_for(fut, timeout)
 
     # -- the worker ------------------------------------------------------------------------------------
@@ -174,11 +207,18 @@ class Batcher:
             batch = [first]
             deadline = time.perf_counter() + self.max_wait_s
             while len(batch) < self.max_batch:
-                left = deadline - time.perf_counter()
                 try:
-                    batch.append(self._queue.get(timeout=left) if left > 0 else self._queue.get_nowait())
+                    batch.append(self._queue.get_nowait())
+                    continue
                 except queue.Empty:
+                    pass
+                left = deadline - time.perf_counter()
+                if left <= 0 or self._arriving <= 0:
                     break
+                try:
+                    batch.append(self._queue.get(timeout=min(left, 0.001)))
+                except queue.Empty:
+                    pass
             batch = [q for q in batch if q.future.set_running_or_notify_cancel()]  # drops timed-out queries
             if batch:
                 self._answer(batch)
