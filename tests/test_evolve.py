@@ -125,3 +125,28 @@ def test_smoke_run_r0_to_r2_survives_kill_9_and_refuses_a_changed_config(tmp_pat
     bad = subprocess.run(_evolve(w, "--config.polish.max_games=3"), env=env, capture_output=True, text=True,
                          timeout=300)
     assert bad.returncode == 2 and "polish.max_games: 4 there, 3 now" in bad.stderr
+
+
+def test_paper_scale_config_keeps_the_huge_model_and_its_smoke_the_options():
+    from configs import evolve_huge
+    from sinvig_jax.llm import make as make_llm
+
+    c = evolve_huge.get_config()
+    assert c.train.model.d_model == 1280 and c.train.optim.name == "adam" and c.world_size == "none"
+    assert c.polish.llm.startswith("openai:") and make_llm(c.polish.llm).name.startswith("openai:")
+    s = evolve_huge.get_config("smoke")
+    assert s.train.model.d_model == 32 and s.train.model.scan and s.train.model.remat
+    assert s.train.optim.name == "adam" and s.train.optim.schedule == "polynomial" and s.polish.llm == "identity"
+    with pytest.raises(loop.EvolveError, match="config.world"):
+        c.world = "/nonexistent/records"
+        loop.ensure_world(c, "/tmp")
+
+
+@pytest.mark.slow
+def test_paper_scale_smoke_runs_a_round(tmp_path):
+    cmd = [sys.executable, "-m", "sinvig_jax.evolve", "--config", "configs/evolve_huge.py:smoke",
+           "--workdir", str(tmp_path / "huge"), "--config.rounds=1"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rounds = json.loads((tmp_path / "huge" / "report.json").read_text())["rounds"]
+    assert [r["round"] for r in rounds] == [0, 1] and rounds[1]["test_mt_vg"] is not None
