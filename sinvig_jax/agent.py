@@ -301,25 +301,18 @@ class Agent:
     def load(cls, checkpoint_dir: str, *, tokenizer_path: str | None = None, which: str = "latest",
              weights: str = "auto", warmup: bool | str = False, compile_cache: str | None = None,
              **options) -> Agent:
-        """Loads checkpoint, config and tokenizer once. The tokenizer is `config.tokenizer.path` unless
-        `tokenizer_path` is given (a relative path is tried from the cwd, then from the checkpoint dir).
+        """Loads checkpoint, config and tokenizer once, by the rules every loader shares (`loading.load`:
+        the tokenizer is `config.tokenizer.path` unless `tokenizer_path` is given; a relative path is
+        tried from the cwd, then from the checkpoint dir).
         `weights`: the moving average or the trained parameters (checkpoint.load_for_inference).
         `warmup`: True (or 'all') compiles every bucketed shape at load, 'single' those of one query
         (an interactive user), see `warm_up`; `compile_cache` (default COMPILE_CACHE when warming up) is
         the persistent compilation cache directory, so a later load reads the programs instead."""
-        from sinvig_jax import checkpoint as ckpt_lib
+        from sinvig_jax import loading
 
-        config, variables, step = ckpt_lib.load_for_inference(checkpoint_dir, which=which, weights=weights)
-        path = tokenizer_path or config.get("tokenizer", {}).get("path", "")
-        if not path:
-            raise FileNotFoundError(f"checkpoint {checkpoint_dir!r} names no tokenizer (config.tokenizer.path): "
-                                    "pass tokenizer_path=")
-        candidates = [path] if os.path.isabs(path) else [path, os.path.join(checkpoint_dir, path)]
-        found = next((p for p in candidates if os.path.isfile(p)), None)
-        if found is None:
-            raise FileNotFoundError(f"tokenizer model {path!r} of checkpoint {checkpoint_dir!r} does not exist "
-                                    f"(looked at {candidates}); pass tokenizer_path=")
-        agent = cls(config, variables, tk.Tokenizer.load(found), name=f"{checkpoint_dir}@{step}", **options)
+        loaded = loading.load(checkpoint_dir, tokenizer_path=tokenizer_path, which=which, weights=weights)
+        step = loaded.step
+        agent = cls(loaded.config, loaded.variables, loaded.tokenizer, name=f"{checkpoint_dir}@{step}", **options)
         agent.step_loaded = step
         if warmup:
             use_compile_cache(compile_cache)

@@ -99,6 +99,8 @@ def main(argv=None) -> int:
     p.add_argument("--beam_size", type=int, default=None)
     p.add_argument("--stop_threshold", type=float, default=None, help="p(yes) needed to answer with a box")
     p.add_argument("--max_turns", type=int, default=None, help="questions before the agent must answer")
+    p.add_argument("--no_warmup", dest="warmup", action="store_false",
+                   help="do not compile the one-query shapes at load (the compilation cache keeps them for next time)")
     cli.add_debug_flag(p)
     a = p.parse_args(argv)
     return cli.run(lambda: _chat(a), debug=a.debug)
@@ -113,7 +115,8 @@ def _chat(a: argparse.Namespace) -> int:
         raise cli.UserError(f"{e} (--image {a.image})") from e
     t0 = time.perf_counter()
     agent = Agent.load(a.checkpoint, tokenizer_path=a.tokenizer, which=a.which, beam_size=a.beam_size,
-                       stop_threshold=a.stop_threshold, max_turns=a.max_turns)
+                       stop_threshold=a.stop_threshold, max_turns=a.max_turns,
+                       warmup="single" if a.warmup else False)  # the first turn as fast as the later ones
     print(f"loaded {agent.name} in {time.perf_counter() - t0:.1f} s (beam {agent.beam_size}, stop threshold "
           f"{agent.stop_threshold:g}, at most {agent.max_turns} questions); image {image.width}x{image.height}. "
           "Type /new for a new request, /quit to end.", flush=True)

@@ -292,7 +292,8 @@ def test_chat_cli_with_scripted_answers(tiny_checkpoint, tmp_path):
     env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu", XLA_FLAGS="")
     proc = subprocess.run([sys.executable, "-m", "sinvig_jax.chat", "--checkpoint", tiny_checkpoint, "--image",
                            str(img_path), "--request", REQUEST, "--out_dir", str(out_dir), "--stop_threshold",
-                           "1.01"], input=script, capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
+                           "1.01", "--no_warmup"],
+                          input=script, capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = proc.stdout
     assert out.count("agent (question") == 2 and out.count("agent (box") == 2, out
