@@ -55,7 +55,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                              resnet_stages=2, resnet_depth=18, image_size=16, max_enc_text_len=64,
                              max_dec_len=24, vocab_size=1152)
         c.train.tokenizer.vocab_size = s.train.tokenizer.vocab_size
-        c.train.data.update(mixture={"train": 1.0, "refer": 1.0}, val="val", batch_size=8, num_workers=0)
+        c.train.data.mixture = {"train": 1.0, "refer": 1.0}  # assigned: update() would merge into the records'
+        c.train.data.update(val="val", batch_size=8, num_workers=0)
         c.train.train.update(total_steps=4, log_every=2, eval_every=0, ckpt_every=2)
         c.train.mesh.fsdp = 1
         c.dialogue_sources = ("train",)
