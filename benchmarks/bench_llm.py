@@ -1,8 +1,8 @@
 """Local LLM backend throughput: generated tokens/s at batch 1 and at the polishing batch sizes, one process.
 
-  python benchmarks/bench_llm.py                                   # SmolLM2-135M, batches 1,8,16,32
-  python benchmarks/bench_llm.py --batches 1,32,64 --prompt_tokens 400 --new_tokens 160
-  python benchmarks/bench_llm.py --spec local:/path/to/model.gguf --json out.json
+  python -m benchmarks.bench_llm                                   # SmolLM2-135M, batches 1,8,16,32
+  python -m benchmarks.bench_llm --batches 1,32,64 --prompt_tokens 400 --new_tokens 160
+  python -m benchmarks.bench_llm --spec local:/path/to/model.gguf --json out.json
 
 Each row is a batch of distinct ChatML prompts of exactly --prompt_tokens tokens (a user message cut to
 length), decoded greedily for exactly --new_tokens tokens (EOS ignored, so every batch size does the same
@@ -22,11 +22,9 @@ import platform
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import jax
 
-import jax  # noqa: E402
-
-from sinvig_jax import llm as llm_lib  # noqa: E402
+from sinvig_jax import llm as llm_lib
 
 _TEXT = ("The robot sees a table with a red cup, a blue bowl, two green bottles and a small yellow box near the "
          "left edge. A person asks for the cup, the robot asks which one, the person answers the red one on the "

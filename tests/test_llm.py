@@ -266,9 +266,9 @@ def test_complete_returns_decoded_text(tiny):
     _, _, llm = tiny
     prompts = ["which one?", [{"role": "system", "content": "Be brief."}, {"role": "user", "content": "the cup"}]]
     texts = llm.complete(prompts, max_tokens=8)
-    for prompt, text in zip(prompts, texts, strict=True):
-        ids = llm.tokenizer.render_chat(llm_lib.as_messages(prompt))
-        assert text == llm.tokenizer.decode(llm.generate([ids], max_tokens=8)[0])
+    ids = [llm.tokenizer.render_chat(llm_lib.as_messages(p)) for p in prompts]
+    assert texts == [llm.tokenizer.decode(o) for o in llm.generate(ids, max_tokens=8)]
+    assert all(texts)
     assert llm.name.startswith("local:tiny.gguf:") and not llm.accepts_images
 
 
