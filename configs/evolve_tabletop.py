@@ -45,11 +45,13 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.polish = ml_collections.ConfigDict()
     c.polish.enabled = True
     c.polish.llm = "local"  # local | local:FILE.gguf | openai:MODEL@URL | identity (no LLM: a control)
-    c.polish.max_games = 256  # polish the first N kept games (0 = all); the rest train raw
+    # polish the first N kept games (0 = all); the rest train raw. The local 135M LLM writes ~30 tokens/s
+    # on 2 CPU cores at batch 64 (BENCHMARKS.md), about 15 s of LLM time a game for the four steps.
+    c.polish.max_games = 64
     c.polish.fallback = "raw"  # a polished game with no accepted rewrite: raw | drop
     c.polish.num_scenarios = 3
-    c.polish.max_tokens = 128
-    c.polish.llm_batch = 32
+    c.polish.max_tokens = 96  # a rewrite of the tabletop's 1-3 turn dialogues fits in ~40-70 tokens
+    c.polish.llm_batch = 64  # a 64-row decode step costs about a 32-row one here
     c.polish.chunk = 64
     c.polish.min_iou = 0.5  # the round's Guesser must still ground a rewrite on the target
 
