@@ -82,7 +82,8 @@ def test_parse_dialogue_reads_the_lines_and_names_what_is_wrong():
     assert dl.parse_dialogue(text, 1) == ("could you pass the bowl?", [("which one?", "the blue one.")])
     for bad, kind in (("human: a\nhuman: b\nhuman: c", "parse:speakers"), ("human: a\nagent: b", "parse:lines"),
                       ("human: a\nagent:\nhuman: c", "parse:empty"),
-                      ("human: a\nagent: " + "x" * 300 + "\nhuman: c", "parse:overlong"), ("no dialogue", "parse:lines")):
+                      ("human: a\nagent: " + "x" * 300 + "\nhuman: c", "parse:overlong"),
+                      ("no dialogue", "parse:lines")):
         with pytest.raises(dl.Rejected) as e:
             dl.parse_dialogue(bad, 1)
         assert e.value.kind == kind, (bad, e.value)
@@ -125,14 +126,15 @@ def test_polish_chunk_accepts_both_variants_with_one_call_per_step():
     assert r.meta["polish"]["game"] == "img0-t1" and r.meta["polish"]["scenario"] in (
         "cooking dinner", "setting the table", "cleaning up")
     assert r.meta["polish"]["key_points"] == ["the person wants the bowl", "it is blue"]
-    assert [v.request for v in rec_lib.variants(r)] == ["while cooking, give me the bowl", "while cooking, give me the bowl"]
+    assert [v.request for v in rec_lib.variants(r)] == ["while cooking, give me the bowl"] * 2
     assert len(examples) == 5 and examples[0]["verdicts"]["enriched"].startswith("accepted")
     # the scenario depends on (seed, game) alone
     again, _, _ = polish_chunk(ScriptedLLM(), BowlGuesser(), games[::-1], Settings())
     assert [g.meta["polish"]["scenario"] for g in again[::-1]] == [g.meta["polish"]["scenario"] for g in out]
 
 
-@pytest.mark.parametrize("mode,reason", [("flip", "meaning:polarity"), ("short", "parse:lines"), ("lost", "ground:iou")])
+@pytest.mark.parametrize("mode,reason",
+                         [("flip", "meaning:polarity"), ("short", "parse:lines"), ("lost", "ground:iou")])
 def test_polish_chunk_rejects_with_reasons_and_falls_back(mode, reason):
     games = [_game(i) for i in range(3)]
     out, counts, _ = polish_chunk(ScriptedLLM(mode), BowlGuesser(), games, Settings(fallback="raw"))
@@ -156,7 +158,8 @@ def test_pick_variant_draws_every_variant_and_leaves_plain_records_alone():
     picks = {rec_lib.pick_variant(r, np.random.default_rng(s)).request for s in range(40)}
     assert picks == {"while cooking, give me the bowl", "the bowl, please"}
     plain, rng = _game(1), np.random.default_rng(0)
-    assert rec_lib.pick_variant(plain, rng) is plain and rng.integers(1 << 30) == np.random.default_rng(0).integers(1 << 30)
+    assert rec_lib.pick_variant(plain, rng) is plain
+    assert rng.integers(1 << 30) == np.random.default_rng(0).integers(1 << 30)  # drew nothing
 
 
 def test_training_examples_read_both_variants(tokenizer, tmp_path):
@@ -191,6 +194,9 @@ def test_run_is_resumable_refuses_other_settings_and_merges(tmp_path):
     merged = list(rec_lib.read_records(s["merged"]["path"]))
     assert [r.image_id for r in merged] == [f"img{i}-t1" for i in range(5)]
     assert len(polish_cli.read_examples(str(tmp_path / "out"))) == 5
+    md = polish_cli.examples_markdown(str(tmp_path / "out"), 2).splitlines()
+    assert len(md) == 4 and md[2].startswith("| img0-t1 | human: give me the bowl<br>agent: is it the red one?")
+    assert "while cooking, give me the bowl" in md[2] and "accepted (IoU 1.00)" in md[2]
     # a crash lost the last chunk: the rerun redoes that chunk only, and the merge is the same
     stem = tmp_path / "out" / "parts" / "polished_r1-s000of001-c000002"
     (tmp_path / "out" / "parts" / f"{stem.name}.arrayrecord").unlink()

@@ -150,11 +150,29 @@ def read_examples(out: str) -> list[dict]:
     return rows
 
 
+def _cell(text: str) -> str:
+    return "<br>".join(line.strip() for line in str(text).splitlines() if line.strip()).replace("|", "/")
+
+
+def examples_markdown(out: str, n: int) -> str:
+    """The first `n` logged games of OUT side by side: original, enriched and simplified rewrite, verdicts."""
+    rows = read_examples(out)[:n]
+    lines = ["| game | original | enriched rewrite (scenario) | simplified rewrite | verdicts |",
+             "|---|---|---|---|---|"]
+    for r in rows:
+        verdicts = "; ".join(f"{v}: {w}" for v, w in sorted(r["verdicts"].items()))
+        lines.append(f"| {r['game']} | {_cell(r['original'])} | {_cell(r['enriched'])}<br>(*{_cell(r['scenario'])}*) | "
+                     f"{_cell(r['simplified'])} | {_cell(verdicts)} |")
+    return "\n".join(lines) + "\n"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sinvig_jax.polish", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="output directory (resumed when it holds this run)")
     p.add_argument("--merge", action="store_true", help="only merge OUT's finished shards")
+    p.add_argument("--show", type=int, default=0, metavar="N",
+                   help="only print the first N logged games of OUT side by side (markdown)")
     p.add_argument("--data", help="kept self-play games (a .arrayrecord, e.g. OUT/selfplay_r1.arrayrecord)")
     p.add_argument("--checkpoint", help="the round's model: its Guesser re-grounds every rewrite")
     p.add_argument("--tokenizer", default=None, help="tokenizer model (default: the checkpoint config's)")
@@ -184,6 +202,9 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
     def go() -> int:
+        if args.show:
+            print(examples_markdown(args.out, args.show), end="")
+            return 0
         if args.merge:
             path, count = chunked.merge(args.out)
             summary = {**summarize(args.out), "merged": {"path": path, "records": count}}
