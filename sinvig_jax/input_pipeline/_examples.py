@@ -1,0 +1,213 @@
+"""One record -> task examples: the prompt and target of each task (`_make_example`), every task at
+once for evaluation (`expand_record`), one drawn by weight for training (`sample_example`), and
+the horizontal flip of a record (`hflip_record`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import numpy as np
+
+from data_pipelines import records as rec_lib
+from data_pipelines.dialogue_meta import answer_kind
+from sinvig_jax import prompts
+from sinvig_jax import tokenizer as tk
+from sinvig_jax.images import record_image as _record_image
+from sinvig_jax.input_pipeline._regions import _with_regions
+from sinvig_jax.input_pipeline._tasks import TASK_IDS, _shapes, task_weights
+from sinvig_jax.prompts import Task
+
+# -- horizontal flips ----------------------------------------------------------------------------
+
+_MIRRORED = {"left": "right", "right": "left", "leftmost": "rightmost", "rightmost": "leftmost"}
+# "right" as in "right now", "right away", "that sounds right", "all right", "that's right" is not a side
+_SIDE_WORD = re.compile(r"\b(leftmost|rightmost|left|(?<!sounds )(?<!that's )(?<!thats )(?<!all )(?<!is )"
+                        r"right(?! now)(?! away))\b", re.IGNORECASE)
+
+
+def mirror_text(text: str) -> str:
+    """`text` as said about the mirrored image: left <-> right, leftmost <-> rightmost (case kept)."""
+    def swap(m: re.Match) -> str:
+        word = m.group(1)
+        out = _MIRRORED[word.lower()]
+        return out.upper() if word.isupper() else out.capitalize() if word[0].isupper() else out
+    return _SIDE_WORD.sub(swap, text)
+
+
+def hflip_record(record: rec_lib.Record) -> rec_lib.Record:
+    """The record of the mirrored image: boxes x -> width - x, side words swapped (`mirror_text`).
+    The image bytes stay as stored; decode with `_record_image(..., flipped=True)`."""
+    boxes = record.boxes.copy()
+    boxes[:, 0] = record.width - record.boxes[:, 2]
+    boxes[:, 2] = record.width - record.boxes[:, 0]
+    meta = dict(record.meta) if isinstance(record.meta, dict) else {}
+    meta["hflip"] = not meta.get("hflip", False)
+    return dataclasses.replace(record, boxes=boxes, request=mirror_text(record.request),
+                               turns=[(mirror_text(q), mirror_text(a)) for q, a in record.turns],
+                               caption=mirror_text(record.caption), meta=meta)
+
+
+# -- examples ------------------------------------------------------------------------------------
+
+
+def _applicable(record: rec_lib.Record, task: Task) -> bool:
+    if task in (Task.QUESTIONER, Task.ORACLE_ANSWER):
+        return bool(record.turns)
+    if task == Task.CAPTION:
+        return bool(record.caption.strip())
+    if task == Task.DETECTION:
+        return len(record.boxes) > 0 and len(record.labels) == len(record.boxes) and all(
+            str(x).strip() for x in record.labels)
+    return True
+
+
+def _check(record: rec_lib.Record) -> None:
+    """Raises InvalidRecordError (naming the record) unless it is labeled, valid training data."""
+    if record.target < 0:
+        raise _Unlabeled(f"record {record.name}: unlabeled (target -1), not training data")
+    record.validate(require_dialogue=True, check_image=False)
+
+
+class _Unlabeled(rec_lib.InvalidRecordError):
+    pass
+
+
+def _pad(ids: np.ndarray, n: int) -> np.ndarray:
+    out = np.zeros(n, np.int32)
+    out[: len(ids)] = ids
+    return out
+
+
+def _make_example(record: rec_lib.Record, task: Task, k: int, image: np.ndarray, tok: tk.Tokenizer,
+                  max_enc: int, max_dec: int) -> dict[str, np.ndarray]:
+    """The example of `task` with k context turns (ignored where the task fixes it)."""
+    turns = record.turns
+    try:
+        bins = tk.box_to_bins(record.target_box, record.width, record.height)
+    except tk.BoxError as e:
+        raise rec_lib.InvalidRecordError(f"record {record.name}: target {e}") from e
+    if task == Task.QUESTIONER:
+        prompt = prompts.build_prompt(task, request=record.request, turns=turns[:k])
+        target: Any = turns[k][0]
+    elif task == Task.GUESSER:
+        k = len(turns)
+        prompt = prompts.build_prompt(task, request=record.request, turns=turns)
+        target = bins
+    elif task == Task.ORACLE_ANSWER:
+        prompt = prompts.build_prompt(task, request=record.request, turns=turns[:k], question=turns[k][0],
+                                      region_bins=bins)
+        target = turns[k][1]
+    elif task == Task.ORACLE_REQUEST:
+        k = 0
+        prompt = prompts.build_prompt(task, region_bins=bins)
+        target = record.request
+    elif task == Task.CAPTION:
+        k = 0
+        prompt = prompts.build_prompt(task)
+        target = record.caption
+    elif task == Task.STOP:
+        prompt = prompts.build_prompt(task, request=record.request, turns=turns[:k])
+        target = prompts.stop_target(k, len(turns))
+    elif task == Task.DETECTION:
+        k = 0
+        prompt = prompts.build_prompt(task)
+        try:
+            all_bins = tk.boxes_to_bins(record.boxes, record.width, record.height)
+        except tk.BoxError as e:
+            raise rec_lib.InvalidRecordError(f"record {record.name}: a box {e}") from e
+        target = prompts.detection_target(record.labels, all_bins)
+    else:
+        raise ValueError(f"unknown task {task}")
+    enc = prompts.encode_prompt(tok, prompt, max_enc)
+    dec = prompts.encode_target(tok, task, target, max_dec)
+    dec_inputs = _pad(dec[:-1], max_dec)
+    dec_targets = _pad(dec[1:], max_dec)
+    return {
+        "image": image,
+        "enc_tokens": _pad(enc, max_enc),
+        "dec_inputs": dec_inputs,
+        "dec_targets": dec_targets,
+        "dec_mask": (dec_targets != tk.PAD_ID).astype(np.float32),
+        "task_id": np.int32(TASK_IDS[task]),
+        "turn": np.int32(k),
+        "target_box": np.asarray(record.target_box, np.float32),
+        "image_size": np.asarray([record.width, record.height], np.int32),
+        "source_id": np.int32(-1),
+        "record_index": np.int32(-1),
+        "valid": np.bool_(True),
+    }
+
+
+def _expand(record: rec_lib.Record, tok: tk.Tokenizer, config, rng: np.random.Generator,
+            tasks: Iterable[Task]) -> list[dict[str, np.ndarray]]:
+    _check(record)
+    size, max_enc, max_dec = _shapes(config)
+    image = _record_image(record, size)
+    n = len(record.turns)
+    out = []
+    for task in tasks:
+        if not _applicable(record, task):
+            continue
+        if task == Task.STOP:
+            ks = [n] + ([int(rng.integers(n))] if n else [])  # 'yes' on the full dialogue, 'no' on a prefix
+        elif task in (Task.QUESTIONER, Task.ORACLE_ANSWER):
+            ks = [int(rng.integers(n))]
+        else:
+            ks = [n]
+        out += [_make_example(record, task, k, image, tok, max_enc, max_dec) for k in ks]
+    return _with_regions(out, record, tok, config)
+
+
+def expand_record(record: rec_lib.Record, tokenizer: tk.Tokenizer, config,
+                  rng: np.random.Generator) -> list[dict[str, np.ndarray]]:
+    """Every enabled task's example of one labeled record (stop: 'yes' and, with turns, 'no').
+
+    Raises records.InvalidRecordError (naming the record) for invalid or unlabeled records.
+    """
+    return _expand(record, tokenizer, config, rng, task_weights(config))
+
+
+def has_negative_answer(record: rec_lib.Record) -> bool:
+    """Whether some turn answers a yes/no question with 'no', by the tabletop world's meta
+    (`tabletop.semantics.answer_kind`); False for records without it."""
+    meta = record.meta if isinstance(record.meta, dict) else {}
+    return any(answer_kind(turn) == "no" for turn in meta.get("dialogue") or ())
+
+
+def sample_example(record: rec_lib.Record, tokenizer: tk.Tokenizer, config, rng: np.random.Generator,
+                   weights: Mapping[Task, float] | None = None) -> dict[str, np.ndarray] | None:
+    """ONE example of a record, its task drawn by weight among the applicable tasks (training).
+
+    Returns None when no enabled task applies; raises InvalidRecordError like `expand_record`.
+    """
+    weights = task_weights(config) if weights is None else weights
+    _check(record)
+    tasks = [t for t in weights if _applicable(record, t)]
+    if not tasks:
+        return None
+    p_flip = float(config.data.get("hflip", 0.0))
+    if not 0.0 <= p_flip <= 1.0:
+        raise ValueError(f"config.data.hflip must be a probability in [0, 1], got {p_flip}")
+    flipped = bool(p_flip) and rng.random() < p_flip  # no draw at 0: the unflipped streams stay as they were
+    if flipped:
+        record = hflip_record(record)
+    p = np.asarray([weights[t] for t in tasks])
+    negation = float(config.data.get("negation_guesser_weight", 1.0))
+    if negation <= 0:
+        raise ValueError(f"config.data.negation_guesser_weight must be > 0, got {negation}")
+    if negation != 1.0 and Task.GUESSER in tasks and has_negative_answer(record):
+        p[tasks.index(Task.GUESSER)] *= negation
+    task = tasks[int(rng.choice(len(tasks), p=p / p.sum()))]
+    n = len(record.turns)
+    if task in (Task.QUESTIONER, Task.ORACLE_ANSWER):
+        k = int(rng.integers(n))
+    elif task == Task.STOP and n and rng.random() < 0.5:
+        k = int(rng.integers(n))  # 'no'
+    else:
+        k = n
+    size, max_enc, max_dec = _shapes(config)
+    ex = _make_example(record, task, k, _record_image(record, size, flipped), tokenizer, max_enc, max_dec)
+    return _with_regions([ex], record, tokenizer, config)[0]
