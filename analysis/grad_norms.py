@@ -13,7 +13,7 @@ per term, the loss, the norm of its gradient over all parameters and over the en
 
 Unweighted: multiply by train.region_loss_weight / candidate_loss_weight for the trainer's mix. Terms
 with no labels in a batch (the pointer in a detection batch) show 0. The terms are the trainer's
-(`train.loss_terms`) on a deterministic forward (no dropout). One compile per batch shape, so the
+(`losses.loss_terms`) on a deterministic forward (no dropout). One compile per batch shape, so the
 first batch of each width is slow.
 """
 
@@ -29,7 +29,7 @@ import optax
 
 from sinvig_jax import checkpoint as ckpt_lib
 from sinvig_jax import input_pipeline as ip
-from sinvig_jax import train as tr
+from sinvig_jax import losses
 from sinvig_jax.models import build_model
 from sinvig_jax.tokenizer import Tokenizer
 
@@ -50,11 +50,11 @@ def main(argv=None) -> int:
     names = ["token", "word", "box", "target"] + (["cand"] if cand else [])
     keys = ("image", "enc_tokens", "dec_inputs", "dec_targets") + ip.REGION_KEYS
 
-    def term_vector(params, b):  # the trainer's loss terms (train.loss_terms), unweighted, as one vector
-        cells, words, bins, _ = tr.region_cell_targets(b, region_cells)
+    def term_vector(params, b):  # the trainer's loss terms (losses.loss_terms), unweighted, as one vector
+        cells, words, bins, _ = losses.region_cell_targets(b, region_cells)
         out = model.apply({"params": params}, b["image"], b["enc_tokens"], b["dec_inputs"], train=False,
                           method=model.forward_with_regions, region_cells=cells)
-        terms, *_ = tr.loss_terms(out, b, words, bins, label_smoothing=float(config.train.label_smoothing),
+        terms, *_ = losses.loss_terms(out, b, words, bins, label_smoothing=float(config.train.label_smoothing),
                                   bin_sigma=float(config.train.get("bin_label_sigma", 0.0)), regions=True,
                                   cand_head=cand)
         v = jnp.stack([terms[n] for n in names])

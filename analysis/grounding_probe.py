@@ -49,9 +49,10 @@ from sinvig_jax.evaluators.common import EvalData
 from sinvig_jax.inference import make_grounder
 from sinvig_jax.input_pipeline import REGION_KEYS, expand_record
 from sinvig_jax.loading import resolve_turn_markers
+from sinvig_jax.losses import cross_entropy
 from sinvig_jax.models import build_model
 from sinvig_jax.prompts import Task
-from sinvig_jax.train import cross_entropy, init_state, make_train_step
+from sinvig_jax.train import init_state, make_train_step
 
 KEYS = ("image", "enc_tokens", "dec_inputs", "dec_targets", "task_id")
 

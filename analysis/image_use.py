@@ -22,9 +22,9 @@ import numpy as np
 
 from sinvig_jax import checkpoint as ckpt_lib
 from sinvig_jax.input_pipeline import TASKS, make_eval_batches, trained_tasks
+from sinvig_jax.losses import cross_entropy, task_sums
 from sinvig_jax.models import build_model
 from sinvig_jax.tokenizer import Tokenizer
-from sinvig_jax.train import cross_entropy, task_sums
 
 
 def shift_within_task(x: np.ndarray, task_id: np.ndarray) -> np.ndarray:

@@ -61,11 +61,11 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.total_steps = 1000
     # > 0: train() may take this many wall seconds, evals and checkpoints included. At each log step it
     # sets the run's length from the measured pace (at most total_steps, as a steady schedule decays
-    # to its end there; train.budget_total_steps); a resumed run keeps its checkpoint's length.
+    # to its end there; train_budget.budget_total_steps); a resumed run keeps its checkpoint's length.
     c.train.time_budget_s = 0.0
     c.train.label_smoothing = 0.1
     # The loss weights below (region, candidate, relation, per task) are inputs of the compiled step
-    # (train.loss_hparams), so a sweep over them reuses the persistent cache's programs.
+    # (losses.loss_hparams), so a sweep over them reuses the persistent cache's programs.
     c.train.region_loss_weight = 1.0  # with model.region_heads: weight of the region word, box and pointer losses
     # with model.region_heads: word and box logits on the first K object-holding cells only (0 = all cells;
     # exact when K covers every image's objects, else train/region_cells_dropped says what is left out)

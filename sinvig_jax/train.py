@@ -33,7 +33,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from sinvig_jax import checkpoint as ckpt_lib
-from sinvig_jax import cli, config_lib, optim, setup_cli_logging
+from sinvig_jax import cli, config_lib, losses, optim, setup_cli_logging
 from sinvig_jax.compile_cache import enable_compile_cache
 from sinvig_jax.input_pipeline import REGION_KEYS, RELATION_KEYS, TASKS  # task_id in batches indexes TASKS
 from sinvig_jax.loading import resolve_turn_markers
@@ -41,7 +41,8 @@ from sinvig_jax.metric_writers import MetricWriter
 from sinvig_jax.models import build_model
 from sinvig_jax.models.sharding import param_partition_specs
 from sinvig_jax.prompts import Task
-from sinvig_jax.tokenizer import BIN_OFFSET, NUM_BINS
+from sinvig_jax.train_budget import BUDGET_CKPT_GUESS_S, BUDGET_EVAL_GUESS_S, budget_total_steps, process0_value
+from sinvig_jax.train_eval import evaluate_val, make_eval_step
 
 log = logging.getLogger("sinvig_jax.train")
 
@@ -100,249 +101,6 @@ class TrainState:
         return dataclasses.asdict(self)
 
 
-def gaussian_bins(bins: jax.Array, num_bins: int, sigma: float, offset: int = 0) -> jax.Array:
-    """[..., num_bins] normalised Gaussians (std `sigma` bins) centred on `bins - offset`."""
-    ids = jnp.arange(num_bins)
-    dist = jnp.exp(-0.5 * ((ids - (bins - offset)[..., None]) / sigma) ** 2)
-    return dist / jnp.maximum(dist.sum(-1, keepdims=True), 1e-9)
-
-
-def bin_soft_targets(targets: jax.Array, vocab: int, sigma: float) -> jax.Array:
-    """Target distributions [B,T,V]: for location-token targets a Gaussian over neighbouring bins
-    (std `sigma` bins), one-hot for every other token."""
-    dist = gaussian_bins(targets, NUM_BINS, sigma, offset=BIN_OFFSET)
-    dist = jnp.pad(dist, [(0, 0)] * (dist.ndim - 1) + [(BIN_OFFSET, vocab - BIN_OFFSET - NUM_BINS)])
-    onehot = jax.nn.one_hot(targets, vocab, dtype=jnp.float32)
-    target_is_bin = (targets >= BIN_OFFSET) & (targets < BIN_OFFSET + NUM_BINS)
-    return jnp.where(target_is_bin[..., None], dist, onehot)
-
-
-def cross_entropy(logits: jax.Array, targets: jax.Array, weights: jax.Array, label_smoothing: float,
-                  bin_sigma: float = 0.0) -> tuple[jax.Array, jax.Array]:
-    """Per-token smoothed cross-entropy and correctness (float32 [B,T] each).
-
-    bin_sigma > 0 spreads each location-token target over neighbouring bins (a Gaussian of that std in
-    bins), so a box a few bins off is penalised less than a wrong one; 0 is plain cross-entropy."""
-    vocab = logits.shape[-1]
-    if bin_sigma > 0:
-        onehot = bin_soft_targets(targets, vocab, bin_sigma)
-    else:
-        onehot = jax.nn.one_hot(targets, vocab, dtype=jnp.float32)
-    if label_smoothing > 0:
-        onehot = onehot * (1.0 - label_smoothing) + label_smoothing / vocab
-    loss = optax.softmax_cross_entropy(logits.astype(jnp.float32), onehot) * weights
-    correct = (jnp.argmax(logits, -1) == targets).astype(jnp.float32) * weights
-    return loss, correct
-
-
-def bag_of_words_loss(logits: jax.Array, words: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Per cell with words (`words` int32 [B,N,P], 0 = none), the cross-entropy of `logits` [B,N,V]
-    against the uniform distribution over its word pieces, averaged over those cells; and how often
-    the argmax is one of them."""
-    logp = jax.nn.log_softmax(logits.astype(jnp.float32), -1)  # [B,N,V]
-    wmask = (words > 0).astype(jnp.float32)  # [B,N,P]
-    picked = jnp.take_along_axis(logp, words, axis=-1) * wmask
-    count = wmask.sum(-1)
-    has_words = (count > 0).astype(jnp.float32)
-    den = jnp.maximum(has_words.sum(), 1.0)
-    loss = (-(picked.sum(-1) / jnp.maximum(count, 1.0)) * has_words).sum() / den
-    top = jnp.argmax(logits, -1)[..., None]
-    return loss, ((top == words).any(-1) * has_words).sum() / den
-
-
-def relation_losses(rank_logits: jax.Array, near_logits: jax.Array, rank: jax.Array, near: jax.Array
-                    ) -> dict[str, jax.Array]:
-    """The relation head (EncoderDecoder.relation_logits) against `relation_targets` of the same cells:
-    the rank cross-entropy (left and right) over the cells with an object and its accuracy; the
-    bag-of-words loss of the near head over the cells that are nearest to something, and its accuracy."""
-    rmask = (rank >= 0).astype(jnp.float32)  # [B,N,2]
-    ce = optax.softmax_cross_entropy_with_integer_labels(rank_logits.astype(jnp.float32), jnp.maximum(rank, 0))
-    den = jnp.maximum(rmask.sum(), 1.0)
-    rank_acc = ((jnp.argmax(rank_logits, -1) == rank) * rmask).sum() / den
-    near_loss, near_acc = bag_of_words_loss(near_logits, near)
-    return {"rank_loss": (ce * rmask).sum() / den, "rank_acc": rank_acc, "near_loss": near_loss, "near_acc": near_acc}
-
-
-def relation_cell_targets(batch: dict[str, jax.Array], cells: jax.Array | None) -> tuple[jax.Array, jax.Array]:
-    """The relation head's targets (region_rank, region_near) on the cells the region heads score
-    (`region_cell_targets`' cells; None: the whole grid); the cells it padded with are empty there,
-    so their ranks are -1 and their near words 0 as well."""
-    rank, near = batch["region_rank"], batch["region_near"]
-    if cells is None:
-        return rank, near
-    keep = jnp.take_along_axis(occupied_cells(batch["region_words"], batch["region_bins"]), cells, axis=-1)[..., None]
-    return (jnp.where(keep, jnp.take_along_axis(rank, cells[..., None], axis=1), -1),
-            jnp.where(keep, jnp.take_along_axis(near, cells[..., None], axis=1), 0))
-
-
-def region_losses(word_logits: jax.Array, bin_logits: jax.Array, target_logits: jax.Array, words: jax.Array,
-                  bins: jax.Array, target_cell: jax.Array, bin_sigma: float) -> dict[str, jax.Array]:
-    """Mean losses of the dense grounding heads (EncoderDecoder.region_logits) on `region_targets`.
-
-    word: per cell with words, cross-entropy against the uniform distribution over its word
-    pieces (a bag of words), averaged over those cells. box: per cell with an object, the
-    location-bin cross-entropy of each coordinate (Gaussian soft targets of std `bin_sigma`
-    bins when > 0), averaged over those cells' coordinates. target: per example with a
-    `target_cell` (>= 0), cross-entropy of the pointer over the cells. Also the word-piece
-    accuracy of the argmax, the mean absolute bin error of the argmax box, the pointer's
-    accuracy and `target_n`, the number of examples with a pointer target (at 0 the target
-    metrics are 0 and mean nothing: `region_log_row` leaves them out).
-    """
-    word_loss, word_acc = bag_of_words_loss(word_logits, words)
-    num_bins = bin_logits.shape[-1]
-    bmask = (bins >= 0).astype(jnp.float32)  # [B,N,4]
-    t = jnp.maximum(bins, 0)
-    if bin_sigma > 0:
-        dist = gaussian_bins(t, num_bins, bin_sigma)
-    else:
-        dist = jax.nn.one_hot(t, num_bins, dtype=jnp.float32)
-    box_ce = optax.softmax_cross_entropy(bin_logits.astype(jnp.float32), dist) * bmask
-    denom = jnp.maximum(bmask.sum(), 1.0)
-    bin_err = (jnp.abs(jnp.argmax(bin_logits, -1) - t) * bmask).sum() / denom
-    tmask = (target_cell >= 0).astype(jnp.float32)
-    tce = optax.softmax_cross_entropy_with_integer_labels(target_logits.astype(jnp.float32),
-                                                          jnp.maximum(target_cell, 0))
-    tden = jnp.maximum(tmask.sum(), 1.0)
-    tacc = ((jnp.argmax(target_logits, -1) == target_cell) * tmask).sum() / tden
-    return {"word_loss": word_loss, "box_loss": box_ce.sum() / denom, "target_loss": (tce * tmask).sum() / tden,
-            "word_acc": word_acc, "bin_err": bin_err, "target_acc": tacc, "target_n": tmask.sum()}
-
-
-def occupied_cells(words: jax.Array, bins: jax.Array) -> jax.Array:
-    """bool [B,N]: the cells that hold an object (region words or bins)."""
-    return (words > 0).any(-1) | (bins >= 0).any(-1)
-
-
-def select_region_cells(words: jax.Array, bins: jax.Array, k: int
-                        ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """The first `k` cells of each example that hold an object (region words or bins), for the
-    word and box heads, whose losses count those cells only: (cells int32 [B,k], their words
-    [B,k,P] and bins [B,k,4], padding cells masked as empty; the fraction of occupied cells left out,
-    0 when no example has more than k). Equal losses to the full grid when k covers every example's
-    objects (the tabletop world has at most 7); train.region_cells sets k."""
-    occupied = occupied_cells(words, bins)  # [B,N]
-    cells = jnp.argsort(~occupied, axis=-1, stable=True)[:, :k].astype(jnp.int32)  # occupied first, in order
-    keep = jnp.take_along_axis(occupied, cells, axis=-1)
-    words_k = jnp.where(keep[..., None], jnp.take_along_axis(words, cells[..., None], axis=1), 0)
-    bins_k = jnp.where(keep[..., None], jnp.take_along_axis(bins, cells[..., None], axis=1), -1)
-    total = occupied.sum()
-    dropped = (total - keep.sum()) / jnp.maximum(total, 1)
-    return cells, words_k, bins_k, dropped.astype(jnp.float32)
-
-
-def candidate_loss(cand_logits: jax.Array, cands: jax.Array) -> dict[str, jax.Array]:
-    """The candidate head (EncoderDecoder.candidate_logits) against `region_cands` (1 candidate, 0 ruled
-    out, -1 ignored): sigmoid cross-entropy averaged over the labelled cells, their accuracy at 0,
-    the fraction of examples with labelled cells whose every cell is right, and `cand_n`, the number
-    of labelled cells."""
-    mask = (cands >= 0).astype(jnp.float32)
-    labels = jnp.maximum(cands, 0).astype(jnp.float32)
-    x = cand_logits.astype(jnp.float32)
-    bce = optax.sigmoid_binary_cross_entropy(x, labels) * mask
-    den = jnp.maximum(mask.sum(), 1.0)
-    right = ((x > 0) == (labels > 0)).astype(jnp.float32) * mask
-    rows = (mask.sum(-1) > 0).astype(jnp.float32)
-    exact = ((right.sum(-1) == mask.sum(-1)).astype(jnp.float32) * rows).sum() / jnp.maximum(rows.sum(), 1.0)
-    return {"cand_loss": bce.sum() / den, "cand_acc": right.sum() / den, "cand_exact": exact, "cand_n": mask.sum()}
-
-
-def region_log_row(metrics: dict[str, Any]) -> dict[str, Any]:
-    """The step's region metrics (the `region_*` keys of the train step's metrics, host values) as
-    `train/...` log fields. A batch without pointer targets (detection, caption) or without
-    candidate labels has no pointer or candidate metrics: they are left out of the row rather than
-    logged as 0, so a curve's mean over logged steps is over the batches that measured them, as the
-    per-task losses are. The counts (`region_target_n`, `region_cand_n`) themselves are not logged."""
-    unmeasured = tuple(f"region_{kind}_" for kind in ("target", "cand") if metrics.get(f"region_{kind}_n") == 0)
-    return {f"train/{k}": v for k, v in metrics.items()
-            if k.startswith("region_") and not k.endswith("_n") and not (unmeasured and k.startswith(unmeasured))}
-
-
-def task_sums(values: jax.Array, weights: jax.Array, task_id: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Per-task sums of token values and of token weights: float32 [len(TASKS)] each."""
-    onehot = jax.nn.one_hot(task_id, len(TASKS), dtype=jnp.float32)  # [B, K]
-    return values.sum(-1) @ onehot, weights.sum(-1) @ onehot
-
-
-def region_cell_targets(batch: dict[str, jax.Array], region_cells: int
-                        ) -> tuple[jax.Array | None, jax.Array, jax.Array, jax.Array | None]:
-    """The word and box heads' cells and targets for a batch: (cells int32 [B, K] or None for the whole
-    grid, region words, region bins, the fraction of occupied cells left out or None), by
-    `select_region_cells` when 0 < train.region_cells < the grid's cells."""
-    words, bins = batch["region_words"], batch["region_bins"]
-    if 0 < region_cells < words.shape[1]:
-        return select_region_cells(words, bins, region_cells)
-    return None, words, bins, None
-
-
-def loss_terms(outputs: Any, batch: dict[str, jax.Array], region_words: jax.Array | None,
-               region_bins: jax.Array | None, *, label_smoothing: float, bin_sigma: float, regions: bool,
-               cand_head: bool, task_scale: jax.Array | None = None,
-               relations: tuple[jax.Array, jax.Array] | None = None
-               ) -> tuple[dict[str, jax.Array], jax.Array, jax.Array, dict[str, jax.Array]]:
-    """The train step's loss terms from the model's outputs (the logits, or with `regions` the tuple of
-    `forward_with_regions`): ({'token'[, 'word', 'box', 'target'[, 'cand'][, 'rank', 'near']]}
-    unweighted means, per-token loss [B,T], per-token correctness [B,T], the region heads' metrics).
-    `region_words` / `region_bins` are the targets of the cells the heads scored (`region_cell_targets`),
-    `relations` (with model.relation_head) the relation head's on those cells (`relation_cell_targets`).
-    `task_scale` ([len(TASKS)], `task_loss_scale`) multiplies each example's token losses by its task's
-    weight in the 'token' term, still divided by the batch's token count; None = all 1."""
-    targets = batch["dec_targets"]
-    weights = (targets > 0).astype(jnp.float32)
-    logits = outputs[0] if regions else outputs
-    tok_loss, correct = cross_entropy(logits, targets, weights, label_smoothing, bin_sigma)
-    scaled = tok_loss if task_scale is None else tok_loss * task_scale[batch["task_id"]][:, None]
-    terms = {"token": scaled.sum() / jnp.maximum(weights.sum(), 1.0)}
-    aux: dict[str, jax.Array] = {}
-    if regions:  # dense grounding heads (EncoderDecoder.region_logits)
-        aux = region_losses(*outputs[1:4], region_words, region_bins, batch["target_cell"], bin_sigma)
-        terms.update(word=aux["word_loss"], box=aux["box_loss"], target=aux["target_loss"])
-        if cand_head:
-            aux.update(candidate_loss(outputs[4], batch["region_cands"]))
-            terms["cand"] = aux["cand_loss"]
-        if relations is not None:
-            aux.update(relation_losses(*outputs[-2:], *relations))
-            terms.update(rank=aux["rank_loss"], near=aux["near_loss"])
-    return terms, tok_loss, correct, aux
-
-
-def task_loss_scale(config: ml_collections.ConfigDict) -> np.ndarray | None:
-    """`train.task_loss_weights` ({task: weight}, the others 1) as a float32 [len(TASKS)] array indexed
-    by task_id, or None when empty."""
-    given = dict(config.train.get("task_loss_weights", {}) or {})
-    names = [str(t) for t in TASKS]
-    unknown = sorted(set(given) - set(names))
-    if unknown:
-        raise ValueError(f"train.task_loss_weights: unknown task(s) {unknown}; expected some of {names}")
-    if not given:
-        return None
-    bad = {k: v for k, v in given.items() if not (float(v) >= 0 and np.isfinite(float(v)))}
-    if bad:
-        raise ValueError(f"train.task_loss_weights must be finite and >= 0, got {bad}")
-    return np.asarray([float(given.get(n, 1.0)) for n in names], np.float32)
-
-
-# The region heads' terms and the train.* weight each one takes.
-LOSS_TERM_WEIGHTS = {"word": "region_loss_weight", "box": "region_loss_weight", "target": "region_loss_weight",
-                     "cand": "candidate_loss_weight", "rank": "relation_loss_weight", "near": "relation_loss_weight"}
-
-
-def loss_hparams(config: ml_collections.ConfigDict) -> dict[str, np.ndarray]:
-    """The loss's weights as float32 arrays, for the jitted step's `hp` beside `optim.hparams`:
-    `loss_<term>` per region-head term of `LOSS_TERM_WEIGHTS` (scalars) and `task_scale` (`task_loss_scale`,
-    ones where none is given). As step inputs rather than constants, a sweep over them shares compiled
-    programs (the persistent cache) as a sweep over the rates does. Raises ValueError for a weight that
-    is negative or not finite."""
-    out: dict[str, np.ndarray] = {}
-    for term, key in LOSS_TERM_WEIGHTS.items():
-        w = float(config.train.get(key, 1.0))
-        if not (np.isfinite(w) and w >= 0):
-            raise ValueError(f"train.{key} must be finite and >= 0, got {w}")
-        out[f"loss_{term}"] = np.float32(w)
-    scale = task_loss_scale(config)
-    out["task_scale"] = np.ones(len(TASKS), np.float32) if scale is None else scale
-    return out
-
-
 def ema_decay(config: ml_collections.ConfigDict) -> float:
     """`train.ema_decay` (0 = no moving average of the parameters), checked to lie in [0, 1)."""
     d = float(config.train.get("ema_decay", 0.0) or 0.0)
@@ -370,28 +128,28 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
     if region_cells < 0:
         raise ValueError(f"train.region_cells must be >= 0 (0 = every grid cell), got {region_cells}")
     # the loss: the token loss (each task's tokens scaled by task_scale) plus the weighted region heads'
-    # terms (`loss_terms`); the weights are constants of the step unless `hp` brings them (loss_hparams)
-    const_weights = loss_hparams(config)
-    const_scale = task_loss_scale(config)  # None (all 1): no scaling in the constants' program
+    # terms (`loss_terms`); the weights are constants of the step unless `hp` brings them (losses.loss_hparams)
+    const_weights = losses.loss_hparams(config)
+    const_scale = losses.task_loss_scale(config)  # None (all 1): no scaling in the constants' program
     const_scale = None if const_scale is None else jnp.asarray(const_scale)
     const_ema = ema_decay(config)  # > 0: the state carries ema_params (init_state), updated every step
 
     def train_step(state: TrainState, batch: dict[str, jax.Array], hp: dict[str, jax.Array] | None = None
                    ) -> tuple[TrainState, dict[str, jax.Array]]:
-        # hp (optim.hparams as arrays, and loss_hparams if the caller adds them): the rates, the schedule's
+        # hp (optim.hparams as arrays, and losses.loss_hparams if the caller adds them): the rates, the schedule's
         # numbers and the loss weights as inputs of the compiled step, not constants in it (one program
         # for a sweep's arms); None: those of `tx` / `schedule` / the config. hp["ema_decay"] likewise.
         tx_, schedule_ = (tx, schedule) if hp is None else optim.make_optimizer(config.optim, 0, hp)
         traced = hp is not None and "task_scale" in hp
         lw = hp if traced else const_weights
-        term_weights = {"token": 1.0, **{t: lw[f"loss_{t}"] for t in LOSS_TERM_WEIGHTS}}
+        term_weights = {"token": 1.0, **{t: lw[f"loss_{t}"] for t in losses.LOSS_TERM_WEIGHTS}}
         task_scale = hp["task_scale"] if traced else const_scale
 
         rng = jax.random.fold_in(jax.random.key(seed + 1), state.step)
         weights = (batch["dec_targets"] > 0).astype(jnp.float32)
-        cells, region_words, region_bins, dropped = (region_cell_targets(batch, region_cells) if regions
+        cells, region_words, region_bins, dropped = (losses.region_cell_targets(batch, region_cells) if regions
                                                      else (None, None, None, None))
-        relations = relation_cell_targets(batch, cells) if rel_head else None
+        relations = losses.relation_cell_targets(batch, cells) if rel_head else None
 
         def loss_fn(params):
             variables = {"params": params}
@@ -403,7 +161,7 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
                               rngs={"dropout": rng}, mutable=mutable,
                               **({"method": model.forward_with_regions, "region_cells": cells} if regions else {}))
             outputs, new_vars = out if mutable else (out, {})
-            terms, tok_loss, correct, aux = loss_terms(
+            terms, tok_loss, correct, aux = losses.loss_terms(
                 outputs, batch, region_words, region_bins, label_smoothing=label_smoothing, bin_sigma=bin_sigma,
                 regions=regions, cand_head=cand_head, task_scale=task_scale, relations=relations)
             loss = sum(term_weights[k] * v for k, v in terms.items())
@@ -432,8 +190,8 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
                                opt_state=keep(new_opt, state.opt_state),
                                batch_stats=keep(new_stats, state.batch_stats),
                                nonfinite=state.nonfinite + (~ok).astype(jnp.int32), ema_params=ema)
-        loss_k, w_k = task_sums(tok_loss, weights, batch["task_id"])
-        corr_k, _ = task_sums(correct, weights, batch["task_id"])
+        loss_k, w_k = losses.task_sums(tok_loss, weights, batch["task_id"])
+        corr_k, _ = losses.task_sums(correct, weights, batch["task_id"])
         metrics = {"loss": loss, "accuracy": correct.sum() / jnp.maximum(weights.sum(), 1.0),
                    "grad_norm": grad_norm, "lr": schedule_(state.step),
                    "task_loss": loss_k, "task_correct": corr_k, "task_tokens": w_k,
@@ -492,48 +250,6 @@ def state_shardings(abstract_state: TrainState, mesh) -> TrainState:
 
 
 # --------------------------------------------------------------------------------------------------
-# Evaluation on val: teacher-forced token accuracy per task, and Guesser success with greedy decoding
-# --------------------------------------------------------------------------------------------------
-def make_eval_step(model):
-    def eval_step(variables, batch):
-        logits = model.apply(variables, batch["image"], batch["enc_tokens"], batch["dec_inputs"], train=False)
-        targets = batch["dec_targets"]
-        weights = (targets > 0).astype(jnp.float32) * batch["valid"][:, None]
-        _, correct = cross_entropy(logits, targets, weights, 0.0)
-        corr_k, w_k = task_sums(correct, weights, batch["task_id"])
-        return corr_k, w_k
-
-    return eval_step
-
-
-def evaluate_val(variables, eval_step, grounder, val_batches, tok_batches) -> dict[str, float]:
-    """Val metrics: token accuracy per task (teacher forcing) and Guesser success rate (IoU > 0.5)."""
-    from sinvig_jax.boxes import box_iou
-
-    out: dict[str, float] = {}
-    corr = np.zeros(len(TASKS))
-    tot = np.zeros(len(TASKS))
-    for batch in tok_batches:
-        c, w = jax.device_get(eval_step(variables, batch))
-        corr += c
-        tot += w
-    for k, task in enumerate(TASKS):
-        if tot[k] > 0:
-            out[f"val/{task.value}_token_acc"] = float(corr[k] / tot[k])
-    hits, ious = [], []
-    for batch in val_batches:
-        boxes = np.asarray(grounder(variables, batch))  # [B, 4] pixel xyxy
-        valid = np.asarray(batch["valid"]) > 0
-        iou = box_iou(boxes, np.asarray(batch["target_box"]))
-        hits.extend((iou > 0.5)[valid].tolist())
-        ious.extend(iou[valid].tolist())
-    if hits:
-        out["val/guesser_success"] = float(np.mean(hits))
-        out["val/guesser_mean_iou"] = float(np.mean(ious))
-    return out
-
-
-# --------------------------------------------------------------------------------------------------
 # main
 # --------------------------------------------------------------------------------------------------
 def check_resumable(saved: dict[str, Any], config: ml_collections.ConfigDict, workdir: str, step: int) -> None:
@@ -568,47 +284,6 @@ def check_resumable(saved: dict[str, Any], config: ml_collections.ConfigDict, wo
         raise ValueError(f"workdir {workdir!r} holds a checkpoint (step {step}) of another model ({fields}); "
                          f"resume it with its own config or start a new --workdir (train.init_from= starts "
                          f"from its weights where the shapes fit)")
-
-
-# train.time_budget_s: the costs assumed for an eval and a checkpoint until the run has measured one
-BUDGET_EVAL_GUESS_S = 30.0
-BUDGET_CKPT_GUESS_S = 5.0
-
-
-def process0_value(x: int) -> int:
-    """`x` as process 0 has it, in every process (one collective; `x` itself in a single process)."""
-    if jax.process_count() == 1:
-        return int(x)
-    from jax.experimental import multihost_utils
-
-    return int(multihost_utils.broadcast_one_to_all(np.int32(x)))
-
-
-def _multiples(after: int, upto: int, every: int) -> int:
-    """How many multiples of `every` lie in (after, upto]."""
-    return upto // every - after // every if every > 0 else 0
-
-
-def budget_total_steps(step: int, elapsed_s: float, budget_s: float, step_s: float, *, max_steps: int,
-                       eval_every: int = 0, eval_s: float = 0.0, ckpt_every: int = 0, ckpt_s: float = 0.0) -> int:
-    """The run's length under `train.time_budget_s`: the largest total in [step, max_steps] for which
-    the steps left (at `step_s` each), the evals (every `eval_every` steps and at the end, `eval_s`
-    each) and the checkpoints (every `ckpt_every` steps and at the end, `ckpt_s` each) end within
-    `budget_s` of the run's start, `elapsed_s` of it being gone at `step`. `step` itself when nothing
-    more fits (the run then ends there, with its final eval and checkpoint)."""
-    if step_s <= 0:
-        raise ValueError(f"step_s must be > 0, got {step_s}")
-
-    def fits(total: int) -> bool:
-        evals = (_multiples(step, total, eval_every) + (total % eval_every != 0)) if eval_every else 0
-        ckpts = _multiples(step, total, ckpt_every) + (not ckpt_every or total % ckpt_every != 0)
-        return elapsed_s + (total - step) * step_s + evals * eval_s + ckpts * ckpt_s <= budget_s
-
-    lo, hi = step, max(step, max_steps)  # the cost only grows with the total: bisect for the last fit
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        lo, hi = (mid, hi) if fits(mid) else (lo, mid - 1)
-    return lo
 
 
 def intervals(config: ml_collections.ConfigDict) -> tuple[int, int]:
@@ -719,8 +394,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     replicated = NamedSharding(mesh, P())
     ema = ema_decay(config)
     ema_on = bool(ema)
-    # the loss weights (loss_hparams) and the moving average's decay: inputs of the step beside optim.hparams
-    step_inputs = loss_hparams(config) | ({"ema_decay": np.float32(ema)} if ema_on else {})
+    # the loss weights (losses.loss_hparams) and the moving average's decay: inputs of the step beside optim.hparams
+    step_inputs = losses.loss_hparams(config) | ({"ema_decay": np.float32(ema)} if ema_on else {})
 
     def run_hparams(total: int) -> dict[str, jax.Array]:
         """optim.hparams for a run of `total` steps (the warmup of train.total_steps), the loss weights and
@@ -816,7 +491,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
                 check_finite(state, nonfinite_before, step, ckpt, m)
                 dt = time.perf_counter() - t_log
                 row = {k: m[k] for k in ("loss", "accuracy", "grad_norm", "lr")}
-                row.update(region_log_row(m))
+                row.update(losses.region_log_row(m))
                 if n_log:
                     row.update(step_time_s=dt / n_log, examples_per_s=n_log * global_bs / dt)
                 if budget and not budget_fixed and n_log:

@@ -13,7 +13,7 @@ from jax.sharding import NamedSharding
 
 from configs import common
 from sinvig_jax import input_pipeline as ip
-from sinvig_jax import optim, train
+from sinvig_jax import losses, optim, train
 from sinvig_jax.models import build_model, encdec, get_model_config
 from tests.conftest import persistent_compile_cache
 
@@ -132,7 +132,7 @@ def test_two_processes_match_one_device():
     assert sorted(o["process"] for o in outs) == [0, 1]
     for o in outs:
         assert o["processes"] == 2 and o["devices"] == 2 and o["finite"]
-        assert o["agreed"] == 100  # train.process0_value: process 0's value in both
+        assert o["agreed"] == 100  # train_budget.process0_value: process 0's value in both
         np.testing.assert_allclose(o["losses"], base, rtol=1e-4)
 
 
@@ -283,12 +283,12 @@ def test_task_loss_weights_scale_their_tasks_token_losses():
     batch = {"dec_targets": jnp.asarray(targets), "task_id": jnp.asarray([1, 0, 2, 3], jnp.int32)}
     kw = dict(label_smoothing=0.0, bin_sigma=0.0, regions=False, cand_head=False)
     config = common.base_config()
-    assert train.task_loss_scale(config) is None  # the default: every task 1
+    assert losses.task_loss_scale(config) is None  # the default: every task 1
     config.train.task_loss_weights = {"guesser": 3.0, "oracle_answer": 0.0}
-    scale = train.task_loss_scale(config)
+    scale = losses.task_loss_scale(config)
     assert [str(t) for t in train.TASKS][1] == "guesser" and scale[1] == 3.0 and scale[0] == 1.0
-    plain, tok, _, _ = train.loss_terms(logits, batch, None, None, **kw)
-    scaled, *_ = train.loss_terms(logits, batch, None, None, task_scale=jnp.asarray(scale), **kw)
+    plain, tok, _, _ = losses.loss_terms(logits, batch, None, None, **kw)
+    scaled, *_ = losses.loss_terms(logits, batch, None, None, task_scale=jnp.asarray(scale), **kw)
     rows = np.asarray(tok).sum(1)
     n = (targets > 0).sum()
     task_of_row = [str(train.TASKS[i]) for i in [1, 0, 2, 3]]
@@ -299,10 +299,10 @@ def test_task_loss_weights_scale_their_tasks_token_losses():
     np.testing.assert_allclose(float(plain["token"]), rows.sum() / n, rtol=1e-6)
     config.train.task_loss_weights = {"guesser": 2.0, "gusser": 1.0}
     with pytest.raises(ValueError, match=r"unknown task\(s\) \['gusser'\]"):
-        train.task_loss_scale(config)
+        losses.task_loss_scale(config)
     config.train.task_loss_weights = {"guesser": -1.0}
     with pytest.raises(ValueError, match="finite and >= 0"):
-        train.task_loss_scale(config)
+        losses.task_loss_scale(config)
 
 
 def test_muon_ns_steps_reach_optax():
@@ -323,7 +323,7 @@ def test_muon_ns_steps_reach_optax():
 
 def test_bin_soft_targets():
     t = jnp.array([[10, 504, 1500, 0]])
-    d = train.bin_soft_targets(t, 1536, 3.0)
+    d = losses.bin_soft_targets(t, 1536, 3.0)
     np.testing.assert_allclose(np.asarray(d.sum(-1)), 1.0, rtol=1e-6)
     assert int(jnp.argmax(d[0, 1])) == 504 and float(d[0, 1, 503]) == pytest.approx(float(d[0, 1, 505]))
     assert float(d[0, 1, :4].sum()) == 0.0 and float(d[0, 1, 1004:].sum()) == 0.0  # bins only
@@ -334,8 +334,8 @@ def test_bin_soft_targets():
     logits_near = jnp.full((1, 1, 1536), -10.0).at[0, 0, 506].set(10.0)
     logits_far = jnp.full((1, 1, 1536), -10.0).at[0, 0, 900].set(10.0)
     w = jnp.ones((1, 1))
-    near, _ = train.cross_entropy(logits_near, t[:, 1:2], w, 0.0, 3.0)
-    far, _ = train.cross_entropy(logits_far, t[:, 1:2], w, 0.0, 3.0)
+    near, _ = losses.cross_entropy(logits_near, t[:, 1:2], w, 0.0, 3.0)
+    far, _ = losses.cross_entropy(logits_far, t[:, 1:2], w, 0.0, 3.0)
     assert float(near[0, 0]) < float(far[0, 0])
 
 
@@ -357,14 +357,14 @@ def test_region_losses_on_crafted_logits():
     word_logits = jnp.zeros((1, 2, v)).at[0, 0, 3].set(100.0).at[0, 1, 5].set(100.0)
     bin_logits = jax.nn.one_hot(jnp.array([[[5, 6, 7, 9], [0, 0, 0, 0]]]), nb) * 100.0
     target_logits = jnp.array([[0.0, 0.0]])  # the pointer: uniform over the two cells
-    out = train.region_losses(word_logits, bin_logits, target_logits, words, bins, jnp.array([1]), 0.0)
+    out = losses.region_losses(word_logits, bin_logits, target_logits, words, bins, jnp.array([1]), 0.0)
     # cell 0 puts all mass on piece 3: loss (0 + 100) / 2 for the bag {3, 4}; cell 1 is not counted
     np.testing.assert_allclose(float(out["word_loss"]), 50.0, rtol=1e-5)
     assert float(out["word_acc"]) == 1.0
     np.testing.assert_allclose(float(out["box_loss"]), 100.0 / 4, rtol=1e-5)  # one coordinate wrong
     np.testing.assert_allclose(float(out["bin_err"]), 1.0 / 4)
     np.testing.assert_allclose(float(out["target_loss"]), np.log(2.0), rtol=1e-5)
-    none = train.region_losses(word_logits, bin_logits, target_logits, words, bins, jnp.array([-1]), 0.0)
+    none = losses.region_losses(word_logits, bin_logits, target_logits, words, bins, jnp.array([-1]), 0.0)
     assert float(none["target_loss"]) == 0.0  # no example with a target cell: nothing counted
     assert float(out["target_n"]) == 1.0 and float(none["target_n"]) == 0.0
 
@@ -376,27 +376,27 @@ def test_select_region_cells_keeps_the_losses_of_the_full_grid():
     bins[0, 3] = (10, 20, 30, 40)  # (an object without words still has a box)
     for c in (0, 1, 2):  # example 1: cells 0, 1, 2
         words[1, c], bins[1, c] = (7 + c, 0), (c, c, c + 5, c + 5)
-    cells, w3, b3, dropped = train.select_region_cells(jnp.asarray(words), jnp.asarray(bins), 3)
+    cells, w3, b3, dropped = losses.select_region_cells(jnp.asarray(words), jnp.asarray(bins), 3)
     assert np.asarray(cells).tolist()[1] == [0, 1, 2] and np.asarray(cells).tolist()[0][:2] == [1, 3]
     assert float(dropped) == 0.0 and np.asarray(b3)[0, 2].tolist() == [-1] * 4  # the padding cell is empty
     assert not np.asarray(w3)[0, 2].any()
     rng = np.random.default_rng(0)
     wl, bl, tl = rng.normal(size=(2, 4, 12)), rng.normal(size=(2, 4, 4, 50)), rng.normal(size=(2, 4))
-    full = train.region_losses(jnp.asarray(wl), jnp.asarray(bl), jnp.asarray(tl), words, bins, jnp.array([1, 2]), 2.0)
+    full = losses.region_losses(jnp.asarray(wl), jnp.asarray(bl), jnp.asarray(tl), words, bins, jnp.array([1, 2]), 2.0)
     take = lambda x: np.take_along_axis(x, np.asarray(cells).reshape(2, 3, *[1] * (x.ndim - 2)), 1)  # noqa: E731
-    sub = train.region_losses(jnp.asarray(take(wl)), jnp.asarray(take(bl)), jnp.asarray(tl), w3, b3,
+    sub = losses.region_losses(jnp.asarray(take(wl)), jnp.asarray(take(bl)), jnp.asarray(tl), w3, b3,
                               jnp.array([1, 2]), 2.0)
     for k in full:
         np.testing.assert_allclose(float(sub[k]), float(full[k]), rtol=1e-6, err_msg=k)
     # fewer cells than objects: the first two of example 1 are kept, one of five objects is left out
-    cells2, _, _, dropped2 = train.select_region_cells(jnp.asarray(words), jnp.asarray(bins), 2)
+    cells2, _, _, dropped2 = losses.select_region_cells(jnp.asarray(words), jnp.asarray(bins), 2)
     assert np.asarray(cells2).tolist() == [[1, 3], [0, 1]] and abs(float(dropped2) - 1 / 5) < 1e-6
 
 
 def test_candidate_loss_on_crafted_logits():
     cands = jnp.array([[1, 0, -1], [-1, -1, -1], [0, 0, 1]])  # row 1: nothing labelled
     logits = jnp.array([[2.0, -2.0, 50.0], [9.0, 9.0, 9.0], [0.5, -1.0, -3.0]])
-    out = train.candidate_loss(logits, cands)
+    out = losses.candidate_loss(logits, cands)
     sp = lambda x: np.log1p(np.exp(x))  # noqa: E731  softplus: the BCE of logit x against label 0 is sp(x)
     expected = (sp(-2.0) + sp(-2.0) + sp(0.5) + sp(-1.0) + sp(3.0)) / 5
     np.testing.assert_allclose(float(out["cand_loss"]), expected, rtol=1e-5)
@@ -411,7 +411,7 @@ def test_relation_losses_and_their_cells_on_crafted_targets():
     rank_logits = jnp.zeros((1, 3, 2, 4)).at[0, 0, 0, 0].set(5.0).at[0, 2, :, 3].set(5.0)  # 1 of 4 right
     near = jnp.array([[[7, 0], [0, 0], [0, 0]]], jnp.int32)  # only cell 0 is nearest to something
     near_logits = jnp.zeros((1, 3, 10)).at[0, 0, 7].set(2.0)
-    out = train.relation_losses(rank_logits, near_logits, rank, near)
+    out = losses.relation_losses(rank_logits, near_logits, rank, near)
     lse = np.log(np.exp(5.0) + 3)
     expected = ((lse - 5.0) + np.log(4.0) + lse + lse) / 4  # cell 0 left and right, cell 2 left and right
     np.testing.assert_allclose(float(out["rank_loss"]), expected, rtol=1e-5)
@@ -421,9 +421,9 @@ def test_relation_losses_and_their_cells_on_crafted_targets():
     # on the region heads' cells: a padding cell (empty) gets no targets whatever it holds
     batch = {"region_rank": rank, "region_near": near, "region_words": jnp.array([[[5], [0], [6]]]),
              "region_bins": jnp.array([[[1, 1, 2, 2], [-1] * 4, [3, 3, 4, 4]]])}
-    r, n = train.relation_cell_targets(batch, jnp.array([[2, 0, 1]], jnp.int32))
+    r, n = losses.relation_cell_targets(batch, jnp.array([[2, 0, 1]], jnp.int32))
     assert r.tolist() == [[[1, 0], [0, 2], [-1, -1]]] and n.tolist() == [[[0, 0], [7, 0], [0, 0]]]
-    r_all, _ = train.relation_cell_targets(batch, None)
+    r_all, _ = losses.relation_cell_targets(batch, None)
     assert r_all is rank
 
 
@@ -431,10 +431,10 @@ def test_region_log_row_leaves_out_metrics_a_batch_did_not_measure():
     m = {"loss": 3.0, "region_word_acc": 0.9, "region_box_loss": 4.0, "region_target_acc": 0.0,
          "region_target_loss": 0.0, "region_target_n": 0.0, "region_cand_acc": 0.75, "region_cand_loss": 0.3,
          "region_cand_exact": 0.5, "region_cand_n": 12.0}
-    row = train.region_log_row(m)  # a batch with candidate labels and no pointer targets
+    row = losses.region_log_row(m)  # a batch with candidate labels and no pointer targets
     assert row == {"train/region_word_acc": 0.9, "train/region_box_loss": 4.0, "train/region_cand_acc": 0.75,
                    "train/region_cand_loss": 0.3, "train/region_cand_exact": 0.5}
-    both = train.region_log_row({**m, "region_target_n": 3.0, "region_cand_n": 0.0})
+    both = losses.region_log_row({**m, "region_target_n": 3.0, "region_cand_n": 0.0})
     assert set(both) == {"train/region_word_acc", "train/region_box_loss", "train/region_target_acc",
                          "train/region_target_loss"}
 
@@ -453,10 +453,10 @@ def region_batch(seed: int = 0, grid: int = 2) -> dict[str, np.ndarray]:
 
 
 def test_one_compiled_step_for_every_loss_weight():
-    """With train.loss_hparams in the step's hp the region, candidate, relation and per-task weights are
+    """With losses.loss_hparams in the step's hp the region, candidate, relation and per-task weights are
     inputs: two arms of a weight sweep lower to the same program, and each gives the loss of the step
     with its weights as constants. A negative or non-finite weight is refused by name."""
-    texts, losses = [], []
+    texts, arm_losses = [], []
     for cand, rel, tasks in ((1.0, 1.0, {}), (3.0, 0.5, {"guesser": 2.0})):
         config = tiny_config(data=1, fsdp=1)
         config.model.update(region_heads=True, candidate_head=True, relation_head=True)
@@ -465,19 +465,19 @@ def test_one_compiled_step_for_every_loss_weight():
         tx, schedule = optim.make_optimizer(config.optim, 10)
         state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))  # noqa: B023
         step = jax.jit(train.make_train_step(model, tx, schedule, config))
-        hp = optim.hparams(config.optim, 10) | train.loss_hparams(config)
+        hp = optim.hparams(config.optim, 10) | losses.loss_hparams(config)
         batch = region_batch()
         texts.append(step.lower(state, batch, hp).as_text())
         traced, const = step(state, batch, hp)[1]["loss"], step(state, batch)[1]["loss"]
         np.testing.assert_allclose(float(traced), float(const), rtol=1e-6)
-        losses.append(float(traced))
+        arm_losses.append(float(traced))
     assert texts[0] == texts[1]
-    assert losses[0] != losses[1]
+    assert arm_losses[0] != arm_losses[1]
     for key, bad in (("candidate_loss_weight", -1.0), ("region_loss_weight", float("nan"))):
         config = tiny_config(data=1, fsdp=1)
         config.train[key] = bad
         with pytest.raises(ValueError, match=f"train.{key} must be finite and >= 0"):
-            train.loss_hparams(config)
+            losses.loss_hparams(config)
 
 
 def test_region_heads_train_and_leave_inference_unchanged():
@@ -533,7 +533,7 @@ def test_ema_averages_the_params_and_weight_decays_are_step_inputs():
         state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))  # noqa: B023
         jax.tree.map(np.testing.assert_array_equal, state.ema_params, state.params)  # starts at the init
         step = jax.jit(train.make_train_step(model, tx, schedule, config))
-        hp = optim.hparams(config.optim, 10) | train.loss_hparams(config) | {"ema_decay": np.float32(ema)}
+        hp = optim.hparams(config.optim, 10) | losses.loss_hparams(config) | {"ema_decay": np.float32(ema)}
         batches = list(synthetic_batches(3))
         texts.append(step.lower(state, batches[0], hp).as_text())
         traced = const = state

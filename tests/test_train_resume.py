@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from sinvig_jax import checkpoint as ckpt_lib
-from sinvig_jax import train
+from sinvig_jax import train, train_budget
 from sinvig_jax.metric_writers import read_jsonl
 from tests.conftest import persistent_compile_cache, tiny_train_config
 
@@ -128,7 +128,7 @@ def test_bucketed_run_compiles_each_width_once_and_trains_the_region_heads(runs)
 
 
 def test_budget_total_steps_fits_the_steps_evals_and_checkpoints_left():
-    bts = train.budget_total_steps
+    bts = train_budget.budget_total_steps
     kw = dict(max_steps=2400, eval_every=550, eval_s=20.0, ckpt_every=550, ckpt_s=5.0)
     # 100 s gone at step 25, 0.5 s a step, 1200 s in all: 1100 s for steps, evals and checkpoints.
     total = bts(25, 100.0, 1200.0, 0.5, **kw)

@@ -448,7 +448,7 @@ class EncoderDecoder(nn.Module):
 
         cells int32 [B, K] (optional): word and bin logits for those cells only ([B, K, V] and
         [B, K, 4, NUM_BINS]; the pointer stays over all N): the cells that hold objects
-        (train.select_region_cells), a few of the N, where those two heads cost most of their FLOPs.
+        (losses.select_region_cells), a few of the N, where those two heads cost most of their FLOPs.
 
         attr_tokens [B, N, D] (optional): the tokens the word and box heads read instead of the
         encoder's image tokens (config.attribute_heads='image': the image stage's, `_encode_for_heads`);
