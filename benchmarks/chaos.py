@@ -66,11 +66,12 @@ def chaos(name: str, fresh_cmd, resume_cmd, compare, ref_dir: str, dir_: str, ki
     cmd = fresh_cmd(dir_)
     while killed < kills and attempts < 4 * kills:
         attempts += 1
-        rc, _ = run(cmd, kill_after=rng.uniform(0.1, 0.9) * t_ref, log=log)
+        rc, t = run(cmd, kill_after=rng.uniform(0.1, 0.9) * t_ref, log=log)
         if rc == -signal.SIGKILL:
             killed += 1
             cmd = resume_cmd(dir_)
         elif rc == 0:  # it ended before the kill: start again, so that each kill interrupts real work
+            t_ref = min(t_ref, t)  # a warm compile cache makes later runs faster than the reference
             shutil.rmtree(dir_, ignore_errors=True)
             cmd = fresh_cmd(dir_)
         else:
