@@ -25,12 +25,6 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.batch_size = 32  # global batch
     c.data.num_workers = 0  # grain worker processes (0 = in-process)
     c.data.shuffle_seed = 0
-    # training: the Guesser's task weight times this on records with a 'no' answer (tabletop meta)
-    c.data.negation_guesser_weight = 1.0
-    # with model.relation_head: the near targets name each landmark by its label or, 'descriptions',
-    # by its colour and label where the records carry colours (input_pipeline.relation_targets)
-    c.data.near_words = "labels"
-    c.data.hflip = 0.0  # training: probability of mirroring an example (image, boxes, left/right words)
     # Length-bucketed training batches (input_pipeline "Length buckets"): windows of bucket_window
     # batches sorted by text length, each batch's text cut to the smallest bucket >= its longest row.
     # bucket_window 0 (or no buckets) = off: every batch padded to model.max_enc_text_len / max_dec_len.
@@ -51,10 +45,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.optim.schedule = "cosine"  # cosine | polynomial | constant
     c.optim.warmup_frac = 0.06
     c.optim.end_lr_frac = 0.0
-    # optim.name='muon' only (optim.py): Muon's peak rate, momentum and weight decay on the hidden matrices
+    # optim.name='muon' only (optim.py): Muon's peak rate and momentum on the hidden matrices (no weight decay)
     c.optim.muon_lr = 0.02
     c.optim.muon_beta = 0.95
-    c.optim.muon_weight_decay = 0.0
     c.optim.muon_ns_steps = 5  # Newton-Schulz iterations per update (optax's default)
 
     c.train = ml_collections.ConfigDict()
@@ -64,7 +57,7 @@ def base_config() -> ml_collections.ConfigDict:
     # to its end there; train_budget.budget_total_steps); a resumed run keeps its checkpoint's length.
     c.train.time_budget_s = 0.0
     c.train.label_smoothing = 0.1
-    # The loss weights below (region, candidate, relation, per task) are inputs of the compiled step
+    # The loss weights below (region, candidate, relation) are inputs of the compiled step
     # (losses.loss_hparams), so a sweep over them reuses the persistent cache's programs.
     c.train.region_loss_weight = 1.0  # with model.region_heads: weight of the region word, box and pointer losses
     # with model.region_heads: word and box logits on the first K object-holding cells only (0 = all cells;
@@ -72,9 +65,6 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.region_cells = 0
     c.train.candidate_loss_weight = 1.0  # with model.candidate_head: weight of the candidate-cell loss
     c.train.relation_loss_weight = 1.0  # with model.relation_head: weight of the rank + near losses
-    # {task: weight} on that task's token losses (the others 1), e.g. {'guesser': 2.0}: more of each
-    # update for a task without sampling more of its (longer) examples
-    c.train.task_loss_weights = {}
     c.train.bin_label_sigma = 0.0  # >0: Gaussian soft targets over neighbouring location bins (train.py)
     c.train.log_every = 50
     c.train.eval_every = 500

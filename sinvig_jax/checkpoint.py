@@ -29,6 +29,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from sinvig_jax.cli import UserError
+from sinvig_jax.config_lib import drop_removed
 
 log = logging.getLogger("sinvig_jax.checkpoint")
 
@@ -193,14 +194,15 @@ class Checkpointer:
         return os.path.join(str(self.last.directory), str(step))
 
     def saved_config(self, step: int) -> dict[str, Any]:
-        """The config saved with checkpoint `step` (as JSON: a nested dict), checked against its checksum."""
+        """The config saved with checkpoint `step` (as JSON: a nested dict), checked against its checksum,
+        without the switches this version removed (`config_lib.drop_removed`)."""
         where = self.step_dir(step)
         config = dict(_read(where, lambda: self.last.restore(
             step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))).config)
         saved = _saved_digests(self.last, step, where)
         if saved is not None:
             verify(where, saved, config=config)
-        return config
+        return drop_removed(config, where)
 
     def restore(self, step: int, abstract_state: Any) -> tuple[Any, Any]:
         """(state, data-iterator state) of checkpoint `step`, checked against their checksums."""
@@ -260,7 +262,7 @@ def load_for_inference(path: str, *, which: str = "latest", weights: str = "auto
         verify(where, saved, state=state, config=meta)
     finally:
         mngr.close()
-    config = ml_collections.ConfigDict(meta)
+    config = ml_collections.ConfigDict(drop_removed(meta, where))
     ema = state.get("ema_params")
     if weights == "ema" and not ema:
         raise ValueError(f"checkpoint {root}/{step} holds no moving average of its parameters (trained with "

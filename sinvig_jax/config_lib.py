@@ -137,3 +137,48 @@ def config_from_cli(config_spec: str, overrides: Sequence[str]) -> ml_collection
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from e
+
+
+# Switches removed after they were measured not to help (docs/EXPERIMENTS.md), with the value that
+# meant off. A checkpoint's saved config may still hold them: `drop_removed` takes them out.
+REMOVED_FIELDS: dict[str, dict[str, Any]] = {
+    "data": {"hflip": 0.0, "negation_guesser_weight": 1.0, "near_words": "labels"},
+    "train": {"task_loss_weights": {}},
+    "optim": {"muon_weight_decay": 0.0},
+}
+# Removed model switches change the parameters when on: such a checkpoint cannot be rebuilt.
+REMOVED_MODEL_FIELDS: dict[str, Any] = {}
+
+
+def _is_off(value: Any, off: Any) -> bool:
+    empty = (None, (), [], {})
+    return value == off or (off in empty and value in empty)
+
+
+def drop_removed(config: dict[str, Any], where: str) -> dict[str, Any]:
+    """`config` (a saved config as a nested dict, e.g. a checkpoint's) without the removed switches
+    (`REMOVED_FIELDS`, `REMOVED_MODEL_FIELDS`), with one warning line naming those it held. A removed
+    model switch that was on is a ConfigError: its parameters have no place in today's model. A
+    removed data / train / optim switch that was on is dropped too (it shaped the training, not the
+    weights), and the warning gives its value."""
+    import logging
+
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in config.items()}
+    dropped = []
+    for section, fields in (*REMOVED_FIELDS.items(), ("model", REMOVED_MODEL_FIELDS)):
+        node = out.get(section)
+        if not isinstance(node, dict):
+            continue
+        for key, off in fields.items():
+            if key not in node:
+                continue
+            value = node.pop(key)
+            if section == "model" and not _is_off(value, off):
+                raise ConfigError(f"{where}: its config has model.{key}={value!r}, a switch this version removed "
+                                  "(measured not to help, docs/EXPERIMENTS.md): its parameters do not fit today's "
+                                  "model; load it with the version that trained it")
+            dropped.append(f"{section}.{key}" + ("" if _is_off(value, off) else f"={value!r}"))
+    if dropped:
+        logging.getLogger("sinvig_jax.config_lib").warning(
+            "%s: dropping removed config fields %s (switches measured not to help)", where, ", ".join(dropped))
+    return out

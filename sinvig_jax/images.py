@@ -33,16 +33,15 @@ def preprocess_image(image: bytes | Image.Image, size: int) -> np.ndarray:
     return _to_array(image, size)
 
 
-def record_image(record: rec_lib.Record, size: int, flipped: bool = False) -> np.ndarray:
-    """A record's image as `preprocess_image` gives it (mirrored left-right with `flipped`); raises
+def record_image(record: rec_lib.Record, size: int) -> np.ndarray:
+    """A record's image as `preprocess_image` gives it; raises
     InvalidRecordError naming the record when the bytes do not decode or the size is not the record's."""
     try:
         img = Image.open(io.BytesIO(record.image))
         if img.size != (record.width, record.height):
             raise rec_lib.InvalidRecordError(f"record {record.name}: image is {img.size[0]}x{img.size[1]} "
                                              f"but record says {record.width}x{record.height}")
-        arr = _to_array(img, size)
-        return arr[:, ::-1] if flipped else arr  # a view: batching copies it into the batch array
+        return _to_array(img, size)
     except rec_lib.InvalidRecordError:
         raise
     except Exception as e:  # PIL raises many types for truncated / garbage bytes

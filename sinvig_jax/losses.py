@@ -198,22 +198,18 @@ def region_cell_targets(batch: dict[str, jax.Array], region_cells: int
 
 def loss_terms(outputs: Any, batch: dict[str, jax.Array], region_words: jax.Array | None,
                region_bins: jax.Array | None, *, label_smoothing: float, bin_sigma: float, regions: bool,
-               cand_head: bool, task_scale: jax.Array | None = None,
-               relations: tuple[jax.Array, jax.Array] | None = None
+               cand_head: bool, relations: tuple[jax.Array, jax.Array] | None = None
                ) -> tuple[dict[str, jax.Array], jax.Array, jax.Array, dict[str, jax.Array]]:
     """The train step's loss terms from the model's outputs (the logits, or with `regions` the tuple of
     `forward_with_regions`): ({'token'[, 'word', 'box', 'target'[, 'cand'][, 'rank', 'near']]}
     unweighted means, per-token loss [B,T], per-token correctness [B,T], the region heads' metrics).
     `region_words` / `region_bins` are the targets of the cells the heads scored (`region_cell_targets`),
-    `relations` (with model.relation_head) the relation head's on those cells (`relation_cell_targets`).
-    `task_scale` ([len(TASKS)], `task_loss_scale`) multiplies each example's token losses by its task's
-    weight in the 'token' term, still divided by the batch's token count; None = all 1."""
+    `relations` (with model.relation_head) the relation head's on those cells (`relation_cell_targets`)."""
     targets = batch["dec_targets"]
     weights = (targets > 0).astype(jnp.float32)
     logits = outputs[0] if regions else outputs
     tok_loss, correct = cross_entropy(logits, targets, weights, label_smoothing, bin_sigma)
-    scaled = tok_loss if task_scale is None else tok_loss * task_scale[batch["task_id"]][:, None]
-    terms = {"token": scaled.sum() / jnp.maximum(weights.sum(), 1.0)}
+    terms = {"token": tok_loss.sum() / jnp.maximum(weights.sum(), 1.0)}
     aux: dict[str, jax.Array] = {}
     if regions:  # dense grounding heads (EncoderDecoder.region_logits)
         aux = region_losses(*outputs[1:4], region_words, region_bins, batch["target_cell"], bin_sigma)
@@ -227,22 +223,6 @@ def loss_terms(outputs: Any, batch: dict[str, jax.Array], region_words: jax.Arra
     return terms, tok_loss, correct, aux
 
 
-def task_loss_scale(config: ml_collections.ConfigDict) -> np.ndarray | None:
-    """`train.task_loss_weights` ({task: weight}, the others 1) as a float32 [len(TASKS)] array indexed
-    by task_id, or None when empty."""
-    given = dict(config.train.get("task_loss_weights", {}) or {})
-    names = [str(t) for t in TASKS]
-    unknown = sorted(set(given) - set(names))
-    if unknown:
-        raise ValueError(f"train.task_loss_weights: unknown task(s) {unknown}; expected some of {names}")
-    if not given:
-        return None
-    bad = {k: v for k, v in given.items() if not (float(v) >= 0 and np.isfinite(float(v)))}
-    if bad:
-        raise ValueError(f"train.task_loss_weights must be finite and >= 0, got {bad}")
-    return np.asarray([float(given.get(n, 1.0)) for n in names], np.float32)
-
-
 # The region heads' terms and the train.* weight each one takes.
 LOSS_TERM_WEIGHTS = {"word": "region_loss_weight", "box": "region_loss_weight", "target": "region_loss_weight",
                      "cand": "candidate_loss_weight", "rank": "relation_loss_weight", "near": "relation_loss_weight"}
@@ -250,9 +230,9 @@ LOSS_TERM_WEIGHTS = {"word": "region_loss_weight", "box": "region_loss_weight", 
 
 def loss_hparams(config: ml_collections.ConfigDict) -> dict[str, np.ndarray]:
     """The loss's weights as float32 arrays, for the jitted step's `hp` beside `optim.hparams`:
-    `loss_<term>` per region-head term of `LOSS_TERM_WEIGHTS` (scalars) and `task_scale` (`task_loss_scale`,
-    ones where none is given). As step inputs rather than constants, a sweep over them shares compiled
-    programs (the persistent cache) as a sweep over the rates does. Raises ValueError for a weight that
+    `loss_<term>` per region-head term of `LOSS_TERM_WEIGHTS` (scalars). As step inputs rather than
+    constants, a sweep over them shares compiled programs (the persistent cache) as a sweep over the
+    rates does. Raises ValueError for a weight that
     is negative or not finite."""
     out: dict[str, np.ndarray] = {}
     for term, key in LOSS_TERM_WEIGHTS.items():
@@ -260,6 +240,4 @@ def loss_hparams(config: ml_collections.ConfigDict) -> dict[str, np.ndarray]:
         if not (np.isfinite(w) and w >= 0):
             raise ValueError(f"train.{key} must be finite and >= 0, got {w}")
         out[f"loss_{term}"] = np.float32(w)
-    scale = task_loss_scale(config)
-    out["task_scale"] = np.ones(len(TASKS), np.float32) if scale is None else scale
     return out

@@ -33,7 +33,6 @@ def hparams(c: ml_collections.ConfigDict, total_steps: int, warmup_of: int | Non
         frac = np.float32(max(1, round(float(c.warmup_frac) * warmup_of)) / total_steps)
     return {"lr": np.float32(c.lr), "muon_lr": np.float32(c.get("muon_lr", c.lr)),
             "weight_decay": np.float32(c.weight_decay),
-            "muon_weight_decay": np.float32(c.get("muon_weight_decay", 0.0)),
             "warmup_frac": frac, "end_lr_frac": np.float32(c.end_lr_frac),
             "total_steps": np.int32(total_steps)}
 
@@ -140,7 +139,7 @@ def make_optimizer(c: ml_collections.ConfigDict, total_steps: int, hp: dict[str,
 
     'muon': optax.contrib.muon (Nesterov momentum `muon_beta`, its update orthogonalised by
     Newton-Schulz) on the matrices of `muon_dimension_numbers`, at a peak rate of `muon_lr` on the same
-    warmup and decay, with weight decay `muon_weight_decay`; AdamW at `lr` on the other parameters.
+    warmup and decay, without weight decay; AdamW at `lr` on the other parameters.
     The returned schedule is AdamW's (the one logged as `lr`)."""
     if c.name not in ("adam", "adamw", "muon"):
         raise ValueError(f"unknown optim.name {c.name!r} (adam | adamw | muon)")
@@ -151,7 +150,7 @@ def make_optimizer(c: ml_collections.ConfigDict, total_steps: int, hp: dict[str,
         ratio = hp["muon_lr"] / hp["lr"]
         muon = optax.contrib.muon(
             lambda step: schedule(step) * ratio, ns_steps=int(c.get("muon_ns_steps", 5)), beta=c.muon_beta,
-            weight_decay=hp["muon_weight_decay"],
+            weight_decay=0.0,
             weight_decay_mask=decay_mask, adam_learning_rate=schedule, adam_b1=c.b1, adam_b2=c.b2,
             eps=c.eps, adam_weight_decay=0.0, muon_weight_dimension_numbers=muon_dimension_numbers)
         # optax's Muon decays every parameter of its AdamW side; the decay mask applies here instead

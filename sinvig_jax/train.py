@@ -127,11 +127,9 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
     region_cells = int(config.train.get("region_cells", 0))
     if region_cells < 0:
         raise ValueError(f"train.region_cells must be >= 0 (0 = every grid cell), got {region_cells}")
-    # the loss: the token loss (each task's tokens scaled by task_scale) plus the weighted region heads'
-    # terms (`loss_terms`); the weights are constants of the step unless `hp` brings them (losses.loss_hparams)
+    # the loss: the token loss plus the weighted region heads' terms (`loss_terms`); the weights are
+    # constants of the step unless `hp` brings them (losses.loss_hparams)
     const_weights = losses.loss_hparams(config)
-    const_scale = losses.task_loss_scale(config)  # None (all 1): no scaling in the constants' program
-    const_scale = None if const_scale is None else jnp.asarray(const_scale)
     const_ema = ema_decay(config)  # > 0: the state carries ema_params (init_state), updated every step
 
     def train_step(state: TrainState, batch: dict[str, jax.Array], hp: dict[str, jax.Array] | None = None
@@ -140,10 +138,8 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
         # numbers and the loss weights as inputs of the compiled step, not constants in it (one program
         # for a sweep's arms); None: those of `tx` / `schedule` / the config. hp["ema_decay"] likewise.
         tx_, schedule_ = (tx, schedule) if hp is None else optim.make_optimizer(config.optim, 0, hp)
-        traced = hp is not None and "task_scale" in hp
-        lw = hp if traced else const_weights
+        lw = hp if hp is not None and "loss_word" in hp else const_weights
         term_weights = {"token": 1.0, **{t: lw[f"loss_{t}"] for t in losses.LOSS_TERM_WEIGHTS}}
-        task_scale = hp["task_scale"] if traced else const_scale
 
         rng = jax.random.fold_in(jax.random.key(seed + 1), state.step)
         weights = (batch["dec_targets"] > 0).astype(jnp.float32)
@@ -163,7 +159,7 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
             outputs, new_vars = out if mutable else (out, {})
             terms, tok_loss, correct, aux = losses.loss_terms(
                 outputs, batch, region_words, region_bins, label_smoothing=label_smoothing, bin_sigma=bin_sigma,
-                regions=regions, cand_head=cand_head, task_scale=task_scale, relations=relations)
+                regions=regions, cand_head=cand_head, relations=relations)
             loss = sum(term_weights[k] * v for k, v in terms.items())
             return loss, (tok_loss, correct, new_vars.get("batch_stats", state.batch_stats), aux)
 

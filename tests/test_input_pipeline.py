@@ -167,31 +167,6 @@ def test_sampling_follows_task_weights(tokenizer, tmp_path):
     assert abs(share - 0.75) < 0.07, share
 
 
-def test_negation_guesser_weight_raises_the_guesser_share_on_records_with_a_no(tokenizer, tmp_path):
-    no = {"candidates0": [0, 1], "dialogue": [{"question": {"kind": "yn"}, "answer": {"polarity": "no"},
-                                               "after": [1]}]}
-    yes = {"candidates0": [0, 1], "dialogue": [{"question": {"kind": "yn"}, "answer": {"polarity": "yes"},
-                                                "after": [1]}]}
-    one = TURNS[:1]
-    assert ip.has_negative_answer(_record(turns=one, meta=no))
-    assert not ip.has_negative_answer(_record(turns=one, meta=yes))
-    assert not ip.has_negative_answer(_record(turns=one))  # no meta: no reweighting
-
-    def share(meta, weight):
-        cfg = _config(tmp_path, {}, tasks={"guesser": 1.0, "stop": 1.0})
-        cfg.data.negation_guesser_weight = weight
-        rng = np.random.default_rng(0)
-        ids = [int(ip.sample_example(_record(turns=one, meta=meta), tokenizer, cfg, rng)["task_id"])
-               for _ in range(400)]
-        return np.mean(np.asarray(ids) == ip.TASK_IDS[Task.GUESSER])
-
-    assert abs(share(no, 3.0) - 0.75) < 0.07  # 3 : 1
-    assert abs(share(yes, 3.0) - 0.5) < 0.07  # untouched
-    assert abs(share(no, 1.0) - 0.5) < 0.07
-    with pytest.raises(ValueError, match="negation_guesser_weight"):
-        share(no, 0.0)
-
-
 def test_preprocess_image_warps_to_square_in_range():
     for data in (_png(40, 20), _png(40, 20, "JPEG"), Image.open(io.BytesIO(_png(40, 20)))):
         x = ip.preprocess_image(data, S)
@@ -287,13 +262,11 @@ def test_deterministic_and_seed_dependent(tokenizer, tmp_path):
     assert (other != np.concatenate([b["record_index"] for b in _take(make(0), 2)])).any()
 
 
-@pytest.mark.parametrize("hflip", [0.0, 0.5])
-def test_state_restores_the_next_batch(tokenizer, tmp_path, hflip):
+def test_state_restores_the_next_batch(tokenizer, tmp_path):
     _write(tmp_path / "a.arrayrecord", 10, "a")
     rec_lib.write_records(tmp_path / "b.arrayrecord", [_record(0, source="b", image=b"not a png")]
                           + [_record(i, source="b") for i in range(1, 6)])
     cfg = _config(tmp_path, {"a": 1.0, "b": 1.0}, batch=4)
-    cfg.data.hflip = hflip  # flips are drawn from each example's own stream: resumed exactly too
     it = ip.make_train_iterator(cfg, tokenizer, process_index=0, process_count=1)
     _take(it, 5)  # crosses epoch boundaries of both sources
     state = json.loads(json.dumps(it.get_state()))  # JSON-able, as grain's orbax handler stores it
@@ -643,11 +616,6 @@ def test_relation_targets_rank_each_label_and_name_what_each_object_is_nearest_t
                    labels=["cup"] * 5, target=0)
     ranks = ip.relation_targets(many, tokenizer, ip.cell_objects(many, 4))["region_rank"]
     assert sorted(map(tuple, ranks[ranks[:, 0] >= 0].tolist())) == [(0, 3), (1, 3), (2, 2), (3, 0), (3, 1)]
-    # a mirrored record swaps the ranks from the left and from the right
-    flip = ip.hflip_record(rec)
-    tf = ip.relation_targets(flip, tokenizer, ip.cell_objects(flip, 4))["region_rank"]
-    assert sorted(map(tuple, tf[tf[:, 0] >= 0].tolist())) == sorted(
-        (b, a) for a, b in t["region_rank"][cells].tolist())
     # no labels: nothing to rank or name
     bare = _record(labels=[])
     tb = ip.relation_targets(bare, tokenizer, ip.cell_objects(bare, 2))
@@ -661,77 +629,3 @@ def test_relation_targets_rank_each_label_and_name_what_each_object_is_nearest_t
     ex = ip.sample_example(rec, tokenizer, c, np.random.default_rng(0))
     np.testing.assert_array_equal(ex["region_rank"], t["region_rank"])
     np.testing.assert_array_equal(ex["region_near"], t["region_near"])
-
-
-def test_near_targets_name_landmarks_by_description(tokenizer):
-    """data.near_words='descriptions': the near targets name a landmark by its colour and label, so the
-    cup near the black ball and the cup near the red one differ (by label alone both say 'ball');
-    records without colours keep their labels; an unknown setting is refused by name."""
-    # 48x16 on a 4x4 grid (cells 12 px wide): cups at x 4 and 44, a black ball at x 16 and a red ball at
-    # x 32 (y 2, each in its own cell)
-    xs, labels = [4, 44, 16, 32], ["cup", "cup", "ball", "ball"]
-    colours = ["blue", "blue", "black", "red"]
-    meta = {"scene": {"objects": [{"colour": c, "category": x} for c, x in zip(colours, labels, strict=True)]}}
-    rec = _record(image=_png(48, 16), width=48, height=16, boxes=[[x - 2, 1, x + 2, 3] for x in xs],
-                  labels=labels, target=0, meta=meta)
-    owner = ip.cell_objects(rec, 4)
-    cells = [int(np.flatnonzero(owner == i)[0]) for i in range(4)]
-    pieces = lambda t, i: [int(x) for x in t["region_near"][cells[i]] if x]  # noqa: E731
-    bag = lambda *names: list(dict.fromkeys(sum((tokenizer.encode(n) for n in names), [])))[: ip.REGION_WORDS]  # noqa: E731
-    by_label = ip.relation_targets(rec, tokenizer, owner)
-    by_desc = ip.relation_targets(rec, tokenizer, owner, near_words="descriptions")
-    # each cup is the nearest cup to the other one; the left cup is the nearest cup to the black ball
-    # and the right one to the red ball; by label both cups are near "cup" and "ball"
-    assert pieces(by_label, 0) == pieces(by_label, 1) == bag("cup", "ball")
-    assert pieces(by_desc, 0) == bag("blue cup", "black ball") and pieces(by_desc, 1) == bag("blue cup", "red ball")
-    # the black ball is the nearest ball to the left cup and to the red ball, the red one to the right
-    # cup and to the black ball
-    assert pieces(by_desc, 2) == bag("blue cup", "red ball") and pieces(by_desc, 3) == bag("blue cup", "black ball")
-    np.testing.assert_array_equal(by_desc["region_rank"], by_label["region_rank"])
-    bare = _record(image=_png(48, 16), width=48, height=16, boxes=rec.boxes, labels=labels, target=0)
-    np.testing.assert_array_equal(
-        ip.relation_targets(bare, tokenizer, owner, near_words="descriptions")["region_near"], by_label["region_near"])
-    with pytest.raises(ValueError, match=r"config.data.near_words must be one of \('labels', 'descriptions'\)"):
-        ip.relation_targets(rec, tokenizer, owner, near_words="colours")
-
-
-# -- horizontal flips ----------------------------------------------------------------------------
-def test_mirror_text_swaps_sides_only():
-    assert ip.mirror_text("is it the one on the left?") == "is it the one on the right?"
-    assert ip.mirror_text("the second cup from the Right, left of the bowl") == \
-        "the second cup from the Left, right of the bowl"
-    assert ip.mirror_text("LEFTMOST or rightmost?") == "RIGHTMOST or leftmost?"
-    # non-spatial senses of "right", and words that only contain a side word, stay
-    for s in ("that sounds right, yes.", "the cup would be handy right now.", "all right", "brightly lit",
-              "lefty"):
-        assert ip.mirror_text(s) == s
-
-
-def test_hflip_mirrors_image_boxes_text_and_region_targets(tokenizer):
-    meta = {"candidates0": [0, 1], "dialogue": [{"after": [1]}]}
-    rec = _record(turns=[("is it on the left?", "no, on the right")], request="the bowl on the right",
-                  caption="a cup left of a bowl, right now", meta=meta)
-    flip = ip.hflip_record(rec)
-    np.testing.assert_array_equal(flip.boxes, [[14, 2, 22, 8], [2, 4, 12, 14]])  # width 24: x -> 24 - x
-    assert flip.request == "the bowl on the left" and flip.turns == [("is it on the right?", "no, on the left")]
-    assert flip.caption == "a cup right of a bowl, right now" and flip.meta["hflip"] and "hflip" not in rec.meta
-    twice = ip.hflip_record(flip)
-    np.testing.assert_array_equal(twice.boxes, rec.boxes)
-    assert (twice.request, twice.turns, twice.caption) == (rec.request, rec.turns, rec.caption)
-    # data.hflip=1: every example is the mirrored one, image included; 0 leaves the stream untouched
-    c = _config(".", {"a": 1.0}, tasks={"guesser": 1.0})
-    c.model.resnet_stages = 2  # 4x4 grid
-    c.model.region_heads = True
-    plain = ip.sample_example(rec, tokenizer, c, np.random.default_rng(3))
-    c.data.hflip = 1.0
-    mirrored = ip.sample_example(rec, tokenizer, c, np.random.default_rng(3))
-    np.testing.assert_array_equal(mirrored["image"], plain["image"][:, ::-1])
-    assert mirrored["dec_targets"][:4].tolist() == tk.box_to_token_ids([2, 4, 12, 14], 24, 16)
-    assert plain["dec_targets"][:4].tolist() == tk.box_to_token_ids([12, 4, 22, 14], 24, 16)
-    assert int(plain["target_cell"]) == 2 * 4 + 2 and int(mirrored["target_cell"]) == 2 * 4 + 1
-    text, text_m = _enc_text(tokenizer, plain), _enc_text(tokenizer, mirrored)
-    assert "bowlontheright" in text and "isitontheleft?human:no,ontheright" in text
-    assert "bowlontheleft" in text_m and "isitontheright?human:no,ontheleft" in text_m
-    c.data.hflip = 1.5
-    with pytest.raises(ValueError, match="hflip"):
-        ip.sample_example(rec, tokenizer, c, np.random.default_rng(3))

@@ -627,3 +627,50 @@ def test_reply_embedding_gives_each_question_its_answer(tokenizer, capsys):
         resolve_turn_markers(config, tokenizer)
     summary.main(["--config", "configs/tabletop_tiny.py", "--no_flops"])  # the default has it; no tokenizer read
     assert "parameters:" in capsys.readouterr().out
+
+
+def test_saved_config_with_removed_switches_loads_the_same_model(tmp_path, caplog):
+    """A checkpoint whose saved config still holds switches this version removed (config_lib.REMOVED_FIELDS,
+    at their off values or, outside the model, on) loads: the fields are dropped with one warning line,
+    and the model its config builds has the saved parameter tree. A removed model switch that was on
+    cannot be rebuilt and is an error naming it."""
+    import json
+    import logging
+
+    import ml_collections
+
+    from configs import common
+    from sinvig_jax import checkpoint as ckpt_lib
+    from sinvig_jax import config_lib
+    from tests.conftest import tiny_model_config
+
+    config = common.base_config()
+    config.model = tiny_model_config()
+    model = build_model(config.model)
+    params = jax.device_get(init_variables(model, jax.random.key(0))["params"])
+    old = ml_collections.ConfigDict(json.loads(config.to_json_best_effort()))  # as an older version saved it
+    with old.ignore_type():
+        old.data.hflip, old.data.negation_guesser_weight, old.data.near_words = 0.5, 1.0, "labels"
+        old.train.task_loss_weights, old.optim.muon_weight_decay = {}, 0.05
+    ckpt = ckpt_lib.Checkpointer(str(tmp_path), keep=1)
+    ckpt.save(1, {"params": params}, {}, old)
+    ckpt.wait()
+    with caplog.at_level(logging.WARNING, logger="sinvig_jax.config_lib"):
+        saved = ckpt.saved_config(1)
+    ckpt.close()
+    assert "hflip" not in saved["data"] and "muon_weight_decay" not in saved["optim"]
+    assert caplog.text.count("dropping removed config fields") == 1
+    assert "data.hflip=0.5" in caplog.text and "optim.muon_weight_decay=0.05" in caplog.text
+    loaded, variables, step = ckpt_lib.load_for_inference(str(tmp_path))
+    assert step == 1 and "task_loss_weights" not in loaded.train and "near_words" not in loaded.data
+    rebuilt = jax.eval_shape(lambda: init_variables(build_model(loaded.model), jax.random.key(0))["params"])
+    assert jax.tree.structure(rebuilt) == jax.tree.structure(variables["params"])
+    assert jax.tree.map(lambda a: a.shape, rebuilt) == jax.tree.map(lambda a: a.shape, variables["params"])
+    # a removed model switch: dropped at its off value, refused when it was on
+    config_lib.REMOVED_MODEL_FIELDS["gone_switch"] = 0
+    try:
+        assert "gone_switch" not in config_lib.drop_removed({"model": {"gone_switch": 0}}, "ckpt")["model"]
+        with pytest.raises(config_lib.ConfigError, match=r"ckpt: its config has model.gone_switch=3"):
+            config_lib.drop_removed({"model": {"gone_switch": 3}}, "ckpt")
+    finally:
+        del config_lib.REMOVED_MODEL_FIELDS["gone_switch"]

@@ -275,36 +275,6 @@ def test_nonfinite_step_not_applied():
                                   np.asarray(state.params["token_embed"]["embedding"]))
 
 
-def test_task_loss_weights_scale_their_tasks_token_losses():
-    rng = np.random.default_rng(0)
-    logits = jnp.asarray(rng.normal(size=(4, 5, 50)), jnp.float32)
-    targets = rng.integers(1, 50, (4, 5)).astype(np.int32)
-    targets[0, 3:] = 0  # padding
-    batch = {"dec_targets": jnp.asarray(targets), "task_id": jnp.asarray([1, 0, 2, 3], jnp.int32)}
-    kw = dict(label_smoothing=0.0, bin_sigma=0.0, regions=False, cand_head=False)
-    config = common.base_config()
-    assert losses.task_loss_scale(config) is None  # the default: every task 1
-    config.train.task_loss_weights = {"guesser": 3.0, "oracle_answer": 0.0}
-    scale = losses.task_loss_scale(config)
-    assert [str(t) for t in train.TASKS][1] == "guesser" and scale[1] == 3.0 and scale[0] == 1.0
-    plain, tok, _, _ = losses.loss_terms(logits, batch, None, None, **kw)
-    scaled, *_ = losses.loss_terms(logits, batch, None, None, task_scale=jnp.asarray(scale), **kw)
-    rows = np.asarray(tok).sum(1)
-    n = (targets > 0).sum()
-    task_of_row = [str(train.TASKS[i]) for i in [1, 0, 2, 3]]
-    assert task_of_row[2] == "oracle_answer"
-    weight = {"guesser": 3.0, "oracle_answer": 0.0}
-    want = sum(r * weight.get(t, 1.0) for r, t in zip(rows, task_of_row, strict=True)) / n
-    np.testing.assert_allclose(float(scaled["token"]), want, rtol=1e-6)
-    np.testing.assert_allclose(float(plain["token"]), rows.sum() / n, rtol=1e-6)
-    config.train.task_loss_weights = {"guesser": 2.0, "gusser": 1.0}
-    with pytest.raises(ValueError, match=r"unknown task\(s\) \['gusser'\]"):
-        losses.task_loss_scale(config)
-    config.train.task_loss_weights = {"guesser": -1.0}
-    with pytest.raises(ValueError, match="finite and >= 0"):
-        losses.task_loss_scale(config)
-
-
 def test_muon_ns_steps_reach_optax():
     params = {"encoder": {"layer_0": {"ffn": {"wi": {"kernel": jnp.asarray(
         np.random.default_rng(0).normal(size=(8, 16)), jnp.float32)}}}}}
@@ -453,14 +423,14 @@ def region_batch(seed: int = 0, grid: int = 2) -> dict[str, np.ndarray]:
 
 
 def test_one_compiled_step_for_every_loss_weight():
-    """With losses.loss_hparams in the step's hp the region, candidate, relation and per-task weights are
+    """With losses.loss_hparams in the step's hp the region, candidate and relation weights are
     inputs: two arms of a weight sweep lower to the same program, and each gives the loss of the step
     with its weights as constants. A negative or non-finite weight is refused by name."""
     texts, arm_losses = [], []
-    for cand, rel, tasks in ((1.0, 1.0, {}), (3.0, 0.5, {"guesser": 2.0})):
+    for cand, rel in ((1.0, 1.0), (3.0, 0.5)):
         config = tiny_config(data=1, fsdp=1)
         config.model.update(region_heads=True, candidate_head=True, relation_head=True)
-        config.train.update(candidate_loss_weight=cand, relation_loss_weight=rel, task_loss_weights=tasks)
+        config.train.update(candidate_loss_weight=cand, relation_loss_weight=rel)
         model = build_model(config.model)
         tx, schedule = optim.make_optimizer(config.optim, 10)
         state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))  # noqa: B023
@@ -521,12 +491,12 @@ def test_region_heads_train_and_leave_inference_unchanged():
 
 def test_ema_averages_the_params_and_weight_decays_are_step_inputs():
     """train.ema_decay keeps min(decay, (1+t)/(10+t)) * ema + (1 - that) * params after every update t; the
-    decays (EMA and both weight decays) are step inputs: two arms lower to one program, and each gives the
+    decays (EMA and the weight decay) are step inputs: two arms lower to one program, and each gives the
     weights of the step with its decays as constants. A decay outside [0, 1) is refused by name."""
     texts, params = [], []
-    for wd, muon_wd, ema in ((0.01, 0.0, 0.9), (0.3, 0.5, 0.5)):
+    for wd, ema in ((0.01, 0.9), (0.3, 0.5)):
         config = tiny_config(data=1, fsdp=1)
-        config.optim.update(name="muon", weight_decay=wd, muon_weight_decay=muon_wd)
+        config.optim.update(name="muon", weight_decay=wd)
         config.train.ema_decay = ema
         model = build_model(config.model)
         tx, schedule = optim.make_optimizer(config.optim, 10)

@@ -22,13 +22,7 @@ mixture proportions, cheap checkpoints) and never puts several examples of one i
 Weight 0 disables a task. `expand_record` instead returns every enabled task's example at once
 (stop: both 'yes' and 'no'); evaluation uses that form.
 
-Horizontal flips (`data.hflip` = p, training only; 0 by default): with probability p an example's
-record is mirrored first (`hflip_record`): the image, every box, and the words left / right /
-leftmost / rightmost in the request, the turns and the caption (not their non-spatial senses: "right
-now", "sounds right"), as referring-expression training usually augments. The scene graph in
-`meta` stays in the original frame (nothing here reads its geometry); `meta["hflip"]` marks the copy.
-
-All randomness of an example (task, turn k, flip) is drawn from `np.random.default_rng((seed,
+All randomness of an example (task, turn k) is drawn from `np.random.default_rng((seed,
 crc32(source), epoch, record_index))`, so it is the same whatever the worker count or host.
 
 Mixture (`config.data.mixture`, {record file stem in data.dir: weight}): weights are EPOCHS PER
@@ -92,7 +86,7 @@ handler: `ocp.args.Composite(..., data=grain.checkpoint.CheckpointSave(it))` to 
 `grain.checkpoint.CheckpointRestore(it)` to restore into a freshly made iterator.
 
 Layout (MaxText's input_pipeline/): this file is the one public face; the parts live in private modules,
-one concern each: `_tasks` (tasks and weights), `_examples` (examples per task, flips), `_regions` (the
+one concern each: `_tasks` (tasks and weights), `_examples` (examples per task), `_regions` (the
 grounding heads' targets), `_mixture` (mixture index, epoch shuffling, `_ToExample`, counters),
 `_buckets` (length buckets, batch shapes), `_state` (`TrainIterator`, file entries), `_train`
 (`make_train_iterator`), `_eval` (`make_eval_batches`).
@@ -106,9 +100,6 @@ from sinvig_jax.input_pipeline._buckets import _lengths, batch_shapes, length_bu
 from sinvig_jax.input_pipeline._eval import make_eval_batches
 from sinvig_jax.input_pipeline._examples import (
     expand_record,
-    has_negative_answer,
-    hflip_record,
-    mirror_text,
     sample_example,
 )
 from sinvig_jax.input_pipeline._mixture import (
@@ -121,7 +112,6 @@ from sinvig_jax.input_pipeline._mixture import (
 )
 from sinvig_jax.input_pipeline._regions import (
     CANDIDATE_TASKS,
-    NEAR_WORDS,
     POINTER_TASKS,
     REGION_KEYS,
     REGION_WORDS,
@@ -139,10 +129,10 @@ from sinvig_jax.input_pipeline._tasks import TASK_IDS, TASKS, task_weights, trai
 from sinvig_jax.input_pipeline._train import make_train_iterator
 
 __all__ = [
-    "CANDIDATE_TASKS", "COUNTER_NAMES", "NEAR_WORDS", "NO_VALID_DRAWS", "POINTER_TASKS", "REGION_KEYS", "REGION_WORDS",
+    "CANDIDATE_TASKS", "COUNTER_NAMES", "NO_VALID_DRAWS", "POINTER_TASKS", "REGION_KEYS", "REGION_WORDS",
     "RELATION_KEYS", "RELATION_RANKS", "TASKS", "TASK_IDS", "NoValidRecordError", "TrainIterator", "_ToExample",
     "_lengths", "batch_shapes", "candidate_cells", "cell_objects", "dialogue_candidates", "expand_record",
-    "file_entry", "has_negative_answer", "hflip_record", "image_grid", "length_buckets", "make_eval_batches",
-    "make_train_iterator", "mirror_text", "mixture_index", "mixture_sources", "object_descriptions",
+    "file_entry", "image_grid", "length_buckets", "make_eval_batches",
+    "make_train_iterator", "mixture_index", "mixture_sources", "object_descriptions",
     "preprocess_image", "region_targets", "relation_targets", "sample_example", "task_weights", "trained_tasks",
 ]

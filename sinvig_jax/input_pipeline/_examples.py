@@ -1,54 +1,20 @@
 """One record -> task examples: the prompt and target of each task (`_make_example`), every task at
-once for evaluation (`expand_record`), one drawn by weight for training (`sample_example`), and
-the horizontal flip of a record (`hflip_record`)."""
+once for evaluation (`expand_record`), one drawn by weight for training (`sample_example`)."""
 
 from __future__ import annotations
 
-import dataclasses
-import re
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
 
 from data_pipelines import records as rec_lib
-from data_pipelines.dialogue_meta import answer_kind
 from sinvig_jax import prompts
 from sinvig_jax import tokenizer as tk
 from sinvig_jax.images import record_image as _record_image
 from sinvig_jax.input_pipeline._regions import _with_regions
 from sinvig_jax.input_pipeline._tasks import TASK_IDS, _shapes, task_weights
 from sinvig_jax.prompts import Task
-
-# -- horizontal flips ----------------------------------------------------------------------------
-
-_MIRRORED = {"left": "right", "right": "left", "leftmost": "rightmost", "rightmost": "leftmost"}
-# "right" as in "right now", "right away", "that sounds right", "all right", "that's right" is not a side
-_SIDE_WORD = re.compile(r"\b(leftmost|rightmost|left|(?<!sounds )(?<!that's )(?<!thats )(?<!all )(?<!is )"
-                        r"right(?! now)(?! away))\b", re.IGNORECASE)
-
-
-def mirror_text(text: str) -> str:
-    """`text` as said about the mirrored image: left <-> right, leftmost <-> rightmost (case kept)."""
-    def swap(m: re.Match) -> str:
-        word = m.group(1)
-        out = _MIRRORED[word.lower()]
-        return out.upper() if word.isupper() else out.capitalize() if word[0].isupper() else out
-    return _SIDE_WORD.sub(swap, text)
-
-
-def hflip_record(record: rec_lib.Record) -> rec_lib.Record:
-    """The record of the mirrored image: boxes x -> width - x, side words swapped (`mirror_text`).
-    The image bytes stay as stored; decode with `_record_image(..., flipped=True)`."""
-    boxes = record.boxes.copy()
-    boxes[:, 0] = record.width - record.boxes[:, 2]
-    boxes[:, 2] = record.width - record.boxes[:, 0]
-    meta = dict(record.meta) if isinstance(record.meta, dict) else {}
-    meta["hflip"] = not meta.get("hflip", False)
-    return dataclasses.replace(record, boxes=boxes, request=mirror_text(record.request),
-                               turns=[(mirror_text(q), mirror_text(a)) for q, a in record.turns],
-                               caption=mirror_text(record.caption), meta=meta)
-
 
 # -- examples ------------------------------------------------------------------------------------
 
@@ -170,13 +136,6 @@ def expand_record(record: rec_lib.Record, tokenizer: tk.Tokenizer, config,
     return _expand(record, tokenizer, config, rng, task_weights(config))
 
 
-def has_negative_answer(record: rec_lib.Record) -> bool:
-    """Whether some turn answers a yes/no question with 'no', by the tabletop world's meta
-    (`tabletop.semantics.answer_kind`); False for records without it."""
-    meta = record.meta if isinstance(record.meta, dict) else {}
-    return any(answer_kind(turn) == "no" for turn in meta.get("dialogue") or ())
-
-
 def sample_example(record: rec_lib.Record, tokenizer: tk.Tokenizer, config, rng: np.random.Generator,
                    weights: Mapping[Task, float] | None = None) -> dict[str, np.ndarray] | None:
     """ONE example of a record, its task drawn by weight among the applicable tasks (training).
@@ -188,18 +147,7 @@ def sample_example(record: rec_lib.Record, tokenizer: tk.Tokenizer, config, rng:
     tasks = [t for t in weights if _applicable(record, t)]
     if not tasks:
         return None
-    p_flip = float(config.data.get("hflip", 0.0))
-    if not 0.0 <= p_flip <= 1.0:
-        raise ValueError(f"config.data.hflip must be a probability in [0, 1], got {p_flip}")
-    flipped = bool(p_flip) and rng.random() < p_flip  # no draw at 0: the unflipped streams stay as they were
-    if flipped:
-        record = hflip_record(record)
     p = np.asarray([weights[t] for t in tasks])
-    negation = float(config.data.get("negation_guesser_weight", 1.0))
-    if negation <= 0:
-        raise ValueError(f"config.data.negation_guesser_weight must be > 0, got {negation}")
-    if negation != 1.0 and Task.GUESSER in tasks and has_negative_answer(record):
-        p[tasks.index(Task.GUESSER)] *= negation
     task = tasks[int(rng.choice(len(tasks), p=p / p.sum()))]
     n = len(record.turns)
     if task in (Task.QUESTIONER, Task.ORACLE_ANSWER):
@@ -209,5 +157,5 @@ def sample_example(record: rec_lib.Record, tokenizer: tk.Tokenizer, config, rng:
     else:
         k = n
     size, max_enc, max_dec = _shapes(config)
-    ex = _make_example(record, task, k, _record_image(record, size, flipped), tokenizer, max_enc, max_dec)
+    ex = _make_example(record, task, k, _record_image(record, size), tokenizer, max_enc, max_dec)
     return _with_regions([ex], record, tokenizer, config)[0]

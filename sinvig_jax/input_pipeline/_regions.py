@@ -15,7 +15,6 @@ from sinvig_jax.prompts import Task
 REGION_WORDS = 4  # word pieces kept per object in the region targets
 REGION_KEYS = ("region_words", "region_bins", "target_cell", "region_cands")  # batch fields with model.region_heads
 RELATION_KEYS = ("region_rank", "region_near")  # and with model.relation_head (`relation_targets`)
-NEAR_WORDS = ("labels", "descriptions")  # what names a landmark in the near targets (config.data.near_words)
 # Tasks whose prompt singles out the target (by dialogue or by region): they get a target_cell.
 POINTER_TASKS = (Task.GUESSER, Task.ORACLE_ANSWER, Task.ORACLE_REQUEST)
 # Tasks whose prompt holds the request and a dialogue prefix: they get that prefix's candidate cells.
@@ -133,7 +132,7 @@ def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
 
 
 def relation_targets(record: rec_lib.Record, tok: tk.Tokenizer, owner: np.ndarray,
-                     max_words: int = REGION_WORDS, near_words: str = "labels") -> dict[str, np.ndarray]:
+                     max_words: int = REGION_WORDS) -> dict[str, np.ndarray]:
     """Per grid cell, relations of its object (`owner`, from `cell_objects`) to the other objects,
     from the boxes and labels alone (any detection annotation has them), for the relation head
     (model.relation_head):
@@ -149,14 +148,8 @@ def relation_targets(record: rec_lib.Record, tok: tk.Tokenizer, owner: np.ndarra
                                                  near the bowl": box centres, ties by index; 0 =
                                                  none / padding)
 
-    near_words 'descriptions' names those objects by `object_descriptions` instead ('black ball'
-    where the tabletop scene graph has colours, the label elsewhere), so that where two balls lie on
-    the table the cup near the black one and the cup near the purple one have different targets
-    ("the cup closest to the black ball"), as the questions name a landmark by its shortest unique
-    phrase. Their pieces fill max_words in the order of the landmarks' indices.
+    The landmarks' label pieces fill max_words in the order of the landmarks' indices.
     """
-    if near_words not in NEAR_WORDS:
-        raise ValueError(f"config.data.near_words must be one of {NEAR_WORDS}, got {near_words!r}")
     n = owner.shape[0]
     rank = np.full((n, 2), -1, np.int32)
     near = np.zeros((n, max_words), np.int32)
@@ -176,13 +169,11 @@ def relation_targets(record: rec_lib.Record, tok: tk.Tokenizer, owner: np.ndarra
             if pool:
                 d = np.hypot(*(centres[pool] - centres[j]).T)
                 nearest_to[pool[int(np.lexsort((pool, d))[0])]].append(j)
-    names = object_descriptions(record) if near_words == "descriptions" else labels
-    names = [str(x).strip() or y for x, y in zip(names, labels, strict=True)]  # no description: the label
-    pieces = {x: tok.encode(x) if x else [] for x in set(names)}
+    pieces = {x: tok.encode(x) if x else [] for x in set(labels)}
     held = np.flatnonzero(owner >= 0)
     rank[held] = obj_rank[owner[held]]
     for cell in held:
-        ids = list(dict.fromkeys(t for j in nearest_to[owner[cell]] for t in pieces[names[j]]))[:max_words]
+        ids = list(dict.fromkeys(t for j in nearest_to[owner[cell]] for t in pieces[labels[j]]))[:max_words]
         near[cell, : len(ids)] = ids
     return {"region_rank": rank, "region_near": near}
 
@@ -198,7 +189,7 @@ def _with_regions(examples: list[dict[str, np.ndarray]], record: rec_lib.Record,
         owner = cell_objects(record, grid)
         regions = region_targets(record, tok, grid, owner=owner)
         if config.model.get("relation_head", False):
-            regions.update(relation_targets(record, tok, owner, near_words=config.data.get("near_words", "labels")))
+            regions.update(relation_targets(record, tok, owner))
         for ex in examples:
             ex.update(regions)
             task = TASKS[int(ex["task_id"])]
