@@ -457,10 +457,13 @@ def _client(server, model, **kw):
 def test_http_batch_is_concurrent_and_in_order(server):
     llm = _client(server, "echo", max_concurrency=4)
     prompts = [f"prompt {i}" for i in range(12)]
+    with server.lock:  # the module's server has served other tests' requests: count this batch's alone
+        server.in_flight = server.max_in_flight = 0
     t0 = time.perf_counter()
     assert llm.complete(prompts) == [f"echo prompt {i}" for i in range(12)]
     assert 1 < server.max_in_flight <= 4
-    assert time.perf_counter() - t0 < 12 * 0.09  # overlapped, not one after another
+    sequential = sum(0.02 * (8 - i % 8) for i in range(12))  # the server's sleeps one after another
+    assert time.perf_counter() - t0 < sequential  # overlapped
 
 
 def test_http_passes_settings_key_and_images(server, monkeypatch):
