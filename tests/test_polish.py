@@ -53,11 +53,13 @@ class ScriptedLLM:
         dialogue = user.split("Dialogue:\n", 1)[1].split("\n\n", 1)[0].splitlines()
         if self.mode == "flip" and "Rewritten" in user:
             return "\n".join(ln.replace("no, the blue", "yes, the blue") for ln in dialogue)
+        if self.mode == "copy":  # a verbatim repeat enriches nothing
+            return "\n".join(dialogue)
         if self.mode == "short":
             return dialogue[0]
         if self.mode == "lost":  # parses and keeps the meaning, but the Guesser no longer finds the bowl
             return "\n".join(ln.replace("bowl", "thing") for ln in dialogue)
-        tag = "while cooking, " if "Rewritten" in user else ""
+        tag = "while cooking, " if "Rewritten" in user else "so, "
         return "Sure!\n" + "\n".join(re.sub(r"^(human|agent): ", rf"\1: {tag}", ln) for ln in dialogue) + "\nDone."
 
 
@@ -126,20 +128,23 @@ def test_polish_chunk_accepts_both_variants_with_one_call_per_step():
     assert r.meta["polish"]["game"] == "img0-t1" and r.meta["polish"]["scenario"] in (
         "cooking dinner", "setting the table", "cleaning up")
     assert r.meta["polish"]["key_points"] == ["the person wants the bowl", "it is blue"]
-    assert [v.request for v in rec_lib.variants(r)] == ["while cooking, give me the bowl"] * 2
+    assert [v.request for v in rec_lib.variants(r)] == ["while cooking, give me the bowl",
+                                                        "so, while cooking, give me the bowl"]
     assert len(examples) == 5 and examples[0]["verdicts"]["enriched"].startswith("accepted")
     # the scenario depends on (seed, game) alone
     again, _, _ = polish_chunk(ScriptedLLM(), BowlGuesser(), games[::-1], Settings())
     assert [g.meta["polish"]["scenario"] for g in again[::-1]] == [g.meta["polish"]["scenario"] for g in out]
 
 
-@pytest.mark.parametrize("mode,reason",
-                         [("flip", "meaning:polarity"), ("short", "parse:lines"), ("lost", "ground:iou")])
+@pytest.mark.parametrize("mode,reason", [("flip", "meaning:polarity"), ("short", "parse:lines"),
+                                         ("lost", "ground:iou"), ("copy", "unchanged")])
 def test_polish_chunk_rejects_with_reasons_and_falls_back(mode, reason):
     games = [_game(i) for i in range(3)]
     out, counts, _ = polish_chunk(ScriptedLLM(mode), BowlGuesser(), games, Settings(fallback="raw"))
     assert counts[f"enriched/reject/{reason}"] == 3
-    if mode == "flip":  # the simplified rewrite of the raw dialogue is still fine
+    if mode == "copy":
+        assert counts["simplified/reject/unchanged"] == 3 and counts["fallback_raw"] == 3
+    elif mode == "flip":  # the simplified rewrite of the raw dialogue is still fine
         assert counts["simplified/accepted"] == 3 and all(len(r.meta["variants"]) == 1 for r in out)
     else:
         assert counts["fallback_raw"] == 3 and [r.turns for r in out] == [g.turns for g in games]

@@ -4,7 +4,7 @@
     request, turns = parse_dialogue(completion, num_turns=len(turns))   # raises Rejected(reason)
     check_meaning(turns, new_turns)            # raises Rejected("meaning:polarity", ...) etc.
 
-`Rejected.kind` is a short category (`parse:lines`, `meaning:colour`, ...) that the polishing counts sum
+`Rejected.kind` is a short category (`parse:lines`, `meaning:colour`, `unchanged`, ...) that the polishing counts sum
 over; its message says what exactly went wrong, for the readable log.
 
 The meaning check is lexical and deliberately strict: per turn, the answer's polarity (yes / no / open)

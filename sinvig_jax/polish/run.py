@@ -163,6 +163,8 @@ def _parse(text: str, game: rec_lib.Record) -> tuple[str, list[tuple[str, str]]]
     try:
         request, turns = dl.parse_dialogue(text, len(game.turns))
         dl.check_meaning(game.turns, turns)
+        if (request, turns) == (game.request.lower(), [(q.lower(), a.lower()) for q, a in game.turns]):
+            raise dl.Rejected("unchanged", "the rewrite repeats the dialogue word for word")
         return request, turns
     except dl.Rejected as e:
         return e
