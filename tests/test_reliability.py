@@ -76,6 +76,7 @@ def test_diverging_update_is_kept_out_of_the_checkpoint_and_the_workdir_resumes(
     np.testing.assert_allclose([v for _, v in losses(work)], [v for _, v in losses(full)], rtol=1e-6)
 
 
+@pytest.mark.slow  # its own compiles; the lr=inf test above covers the same guard in the default suite
 def test_step_keeps_the_old_state_when_the_new_weights_overflow():
     """lr=1e30: the loss and gradients at the old weights are finite, the new weights (~1e30) are not usable."""
     from sinvig_jax import optim
@@ -363,7 +364,8 @@ def bad_inputs(tiny_checkpoint: str, tiny_world: dict, root) -> list[tuple[str, 
     _truncated(os.path.join(tiny_world["dir"], "test.arrayrecord"), data / "test.arrayrecord")
     pool = _truncated(os.path.join(tiny_world["dir"], "unlabeled.arrayrecord"), root / "pool.arrayrecord", 0.9)
     tiny = "configs/tabletop_tiny.py:smoke"
-    chat = lambda ckpt, img=image: ["--checkpoint", ckpt, "--image", str(img), "--out_dir", str(root / "boxes")]  # noqa: E731
+    chat = lambda ckpt, img=image: ["--checkpoint", ckpt, "--image", str(img), "--out_dir", str(root / "boxes"),  # noqa: E731
+                                    "--no_warmup"]  # the errors come before or without any compile
     rows = [
         ("missing checkpoint", "chat", chat(ck["missing"]), b"", ck["missing"]),
         ("empty checkpoint dir", "chat", chat(ck["empty"]), b"", ck["empty"]),
