@@ -26,6 +26,12 @@ def test_check_config_refuses_another_config_but_not_more_rounds(tmp_path):
     loop.check_config(str(tmp_path), c)
     c.rounds = 5  # extending the run is a resume
     loop.check_config(str(tmp_path), c)
+    with open(tmp_path / "evolve_config.json") as f:  # a run begun before a switch was removed resumes
+        stored = json.load(f)
+    stored["train"]["data"]["hflip"] = 0.0
+    with open(tmp_path / "evolve_config.json", "w") as f:
+        json.dump(stored, f)
+    loop.check_config(str(tmp_path), c)
     c.polish.max_games = 7
     c.train.optim.lr = 1.0
     with pytest.raises(loop.EvolveError, match=r"polish.max_games: 4 there, 7 now.*train.optim.lr"):

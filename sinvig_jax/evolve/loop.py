@@ -87,7 +87,10 @@ def check_config(workdir: str, config: ml_collections.ConfigDict) -> None:
         with open(path, encoding="utf-8") as f:
             old = json.load(f)
         a, b = _flatten(old), _flatten(now)
-        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUMABLE_KEYS)
+        # a switch removed from the code since the run began (config_lib.REMOVED_FIELDS) is no difference
+        removed = {f"train.{sec}.{key}" for sec, fields in config_lib.REMOVED_FIELDS.items() for key in fields}
+        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUMABLE_KEYS
+                      and not (k in removed and k not in b))
         if diff:
             raise EvolveError(f"{path} was written with another config: "
                               + "; ".join(f"{k}: {a.get(k)!r} there, {b.get(k)!r} now" for k in diff[:8])
