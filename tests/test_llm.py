@@ -459,11 +459,8 @@ def test_http_batch_is_concurrent_and_in_order(server):
     prompts = [f"prompt {i}" for i in range(12)]
     with server.lock:  # the module's server has served other tests' requests: count this batch's alone
         server.in_flight = server.max_in_flight = 0
-    t0 = time.perf_counter()
-    assert llm.complete(prompts) == [f"echo prompt {i}" for i in range(12)]
-    assert 1 < server.max_in_flight <= 4
-    sequential = sum(0.02 * (8 - i % 8) for i in range(12))  # the server's sleeps one after another
-    assert time.perf_counter() - t0 < sequential  # overlapped
+    assert llm.complete(prompts) == [f"echo prompt {i}" for i in range(12)]  # in order, though later ones answer sooner
+    assert 1 < server.max_in_flight <= 4  # overlapped, within the limit (wall time is the machine's, not asserted)
 
 
 def test_http_passes_settings_key_and_images(server, monkeypatch):
