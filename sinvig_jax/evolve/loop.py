@@ -204,7 +204,7 @@ def _merged(out: str, hosts: Hosts, merge: Callable[[], tuple[str, int]], summar
     if hosts.main and not os.path.exists(target):
         merge()
     hosts.wait_for(target)
-    return {**summarize(out), "merged": {"path": target, "records": len(rec_lib.RecordReader(target))}}
+    return {**summarize(out), "merged": {"path": target, "records": _count_records(target)}}
 
 
 def run_polish(config, checkpoint: str, world: dict, data: str, out: str, k: int,
@@ -255,12 +255,20 @@ def mix_round(config, world: dict, workdir: str, k: int, selfplay_out: dict, pol
     mixture = {name: float(config.round.epochs_other) for name, w in dict(base.data.mixture).items() if w > 0}
     mixture.update({f"gen_r{j}": float(config.round.epochs_other) for j in range(1, k)})
     mixture[f"gen_r{k}"] = float(config.round.epochs_generated)
-    sizes = {name: len(rec_lib.RecordReader(os.path.join(d, f"{name}.arrayrecord"))) for name in mixture}
+    sizes = {name: _count_records(os.path.join(d, f"{name}.arrayrecord")) for name in mixture}
     examples = sum(mixture[n] * sizes[n] for n in mixture)
     steps = int(config.round.steps) or max(int(config.round.min_steps),
                                            math.ceil(examples / int(base.data.batch_size)))
     return {"dir": d, "mixture": mixture, "sizes": sizes, "examples_per_round": round(examples, 1), "steps": steps,
             "generated": n_gen}
+
+
+def _count_records(path: str) -> int:
+    reader = rec_lib.RecordReader(path)
+    try:
+        return len(reader)
+    finally:
+        reader.close()
 
 
 def _link(src: str, dst: str) -> None:

@@ -116,18 +116,6 @@ class Latency(BaseModel):
     model: float
 
 
-class SessionReply(BaseModel):
-    session_id: str
-    action: ActionOut
-    request: str
-    turns: list[tuple[str, str]]
-    image_size: tuple[int, int]
-    latency_ms: Latency
-    batch_size: int
-    model: str
-    expires_in_s: float
-
-
 class GroundReply(BaseModel):
     action: ActionOut
     turns: list[tuple[str, str]]
@@ -135,6 +123,14 @@ class GroundReply(BaseModel):
     latency_ms: Latency
     batch_size: int
     model: str
+
+
+class SessionReply(GroundReply):
+    """A session's reply: the one-shot reply's fields, and the session's id, request and expiry."""
+
+    session_id: str
+    request: str
+    expires_in_s: float
 
 
 def _body_doc(model: type[BaseModel], form: dict[str, Any]) -> dict:
