@@ -379,6 +379,7 @@ class _Server:
 
             def _send(self, code: int, body, content_type: str = "application/json"):
                 data = body if isinstance(body, bytes) else json.dumps(body).encode()
+                self._done()  # before a byte goes out: the client may send its next request once it reads this
                 self.send_response(code)
                 self.send_header("Content-Type", content_type)
                 self.send_header("Content-Length", str(len(data)))
@@ -391,9 +392,16 @@ class _Server:
                     outer.requests.append({**req, "auth": self.headers.get("Authorization"), "path": self.path})
                     outer.in_flight += 1
                     outer.max_in_flight = max(outer.max_in_flight, outer.in_flight)
+                self._counted = True
                 try:
                     outer.answer(self, req)
                 finally:
+                    self._done()
+
+            def _done(self):
+                """This request leaves the in-flight count (once)."""
+                if getattr(self, "_counted", False):
+                    self._counted = False
                     with outer.lock:
                         outer.in_flight -= 1
 
