@@ -1,7 +1,6 @@
 """CNN probe: how fast the model's ResNet alone learns what is in each image-grid cell.
 
   python -m analysis.cnn_probe --steps 800                      # the tabletop_tiny ResNet (64 px, 4x4 grid)
-  python -m analysis.cnn_probe --steps 800 --coord_channels     # with CoordConv input planes
   python -m analysis.cnn_probe --steps 800 --stages 2           # 8x8 grid
   python -m analysis.cnn_probe --steps 800 --image_size 96      # 6x6 grid (the config's size now)
   python -m analysis.cnn_probe --steps 800 --groups 4           # GroupNorm with 4 groups
@@ -40,13 +39,12 @@ from sinvig_jax.models.resnet import ResNet, resnet_stride
 class CellProbe(nn.Module):
     width: int
     stages: int
-    coord_channels: bool
     vocab: int
     groups: int = 32
 
     @nn.compact
     def __call__(self, x):
-        f = ResNet(18, self.width, self.stages, groups=self.groups, coord_channels=self.coord_channels)(x, train=True)
+        f = ResNet(18, self.width, self.stages, groups=self.groups)(x, train=True)
         b, h, w, _ = f.shape
         hid = nn.gelu(nn.Dense(128)(f.reshape(b, h * w, -1)))
         return (nn.Dense(self.vocab)(hid), nn.Dense(len(CATEGORIES) + 1)(hid),
@@ -63,7 +61,6 @@ def main(argv=None) -> None:
     p.add_argument("--stages", type=int, default=3)
     p.add_argument("--width", type=int, default=16)
     p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--coord_channels", action="store_true")
     p.add_argument("--groups", type=int, default=32, help="GroupNorm groups at most (gcd with the channels)")
     p.add_argument("--heldout", type=int, default=500, help="records after --records, scored every 100 steps")
     a = p.parse_args(argv)
@@ -79,7 +76,7 @@ def main(argv=None) -> None:
     n_train = min(a.records, len(recs) - 1)
     held = np.arange(n_train, len(recs))
 
-    model = CellProbe(a.width, a.stages, a.coord_channels, tok.vocab_size, a.groups)
+    model = CellProbe(a.width, a.stages, tok.vocab_size, a.groups)
     params = model.init(jax.random.key(0), images[:2])["params"]
     tx = optax.adamw(a.lr)
     opt = tx.init(params)

@@ -147,7 +147,7 @@ REMOVED_FIELDS: dict[str, dict[str, Any]] = {
     "optim": {"muon_weight_decay": 0.0},
 }
 # Removed model switches change the parameters when on: such a checkpoint cannot be rebuilt.
-REMOVED_MODEL_FIELDS: dict[str, Any] = {}
+REMOVED_MODEL_FIELDS: dict[str, Any] = {"coord_channels": False, "attention_dropout": 0.0}
 
 
 def _is_off(value: Any, off: Any) -> bool:

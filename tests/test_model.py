@@ -337,20 +337,6 @@ def test_rel_pos_bias_scan_remat_match_plain(tiny_rel, batch):
     assert diff < 1e-5, f"scan+remat vs plain max abs diff {diff}"
 
 
-def test_coord_planes_and_coord_channels():
-    from sinvig_jax.models.resnet import coord_planes
-
-    p = np.asarray(coord_planes((2, 4, 8, 3), jnp.float32))
-    assert p.shape == (2, 4, 8, 2)
-    np.testing.assert_allclose(p[0, 0, :, 0], (np.arange(8) + 0.5) / 8 * 2 - 1)  # x along the width
-    np.testing.assert_allclose(p[1, :, 3, 1], (np.arange(4) + 0.5) / 4 * 2 - 1)  # y along the height
-    x = jax.ShapeDtypeStruct((1, 16, 16, 3), jnp.float32)
-    plain = jax.eval_shape(ResNet(depth=18, width=8, num_stages=2).init, jax.random.key(0), x)
-    coord = jax.eval_shape(ResNet(depth=18, width=8, num_stages=2, coord_channels=True).init, jax.random.key(0), x)
-    assert plain["params"]["stem_conv"]["kernel"].shape[2] == 3
-    assert coord["params"]["stem_conv"]["kernel"].shape[2] == 5  # RGB + x + y
-
-
 def test_patch_stem_keeps_the_stride_and_refuses_bad_inputs():
     """`stem='patch'` (one 4x4/4 conv) gives the conv stem's grid and channels from different stem
     weights, and refuses sides not divisible by 4 or an unknown stem."""

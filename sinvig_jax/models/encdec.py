@@ -378,7 +378,6 @@ class EncoderDecoder(nn.Module):
         dtype, param_dtype = jnp.dtype(c.dtype), jnp.dtype(c.param_dtype)
         self.resnet = ResNet(depth=c.resnet_depth, width=c.resnet_width,
                              num_stages=c.resnet_stages, norm=c.norm, groups=c.get("norm_groups", 32),
-                             coord_channels=c.get("coord_channels", False),
                              stem=c.get("resnet_stem", "conv"), dtype=dtype,
                              param_dtype=param_dtype)
         init = nn.initializers.normal(c.d_model**-0.5)

@@ -126,8 +126,6 @@ class MultiHeadAttention(nn.Module):
     head_scale: bool = False
     qk_norm: bool = False  # RMSNorm over head_dim on queries and keys (keys normed before caching)
     out_init: Any = dense_init
-    attention_dropout: float = 0.0
-    deterministic: bool = True
     decode: bool = False
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
@@ -187,8 +185,6 @@ class MultiHeadAttention(nn.Module):
         if mask is not None:
             logits = jnp.where(mask, logits, NEG_INF)
         weights = jax.nn.softmax(logits, axis=-1)
-        if not self.deterministic and self.attention_dropout > 0:
-            weights = nn.Dropout(self.attention_dropout)(weights, deterministic=False)
         out = jnp.einsum("bhqk,bkhd->bqhd", weights.astype(self.dtype), v)
         if self.head_scale:
             scale = self.param("head_scale", nn.initializers.ones, (self.num_heads, 1),
@@ -259,9 +255,7 @@ class _Block(nn.Module):
         c = self.config
         dtype, param_dtype = self._dtypes()
         return MultiHeadAttention(num_heads=c.num_heads, head_scale=c.normformer,
-                                  qk_norm=c.get("qk_norm", False), out_init=self._out_init(),
-                                  attention_dropout=c.attention_dropout,
-                                  deterministic=self.deterministic, dtype=dtype,
+                                  qk_norm=c.get("qk_norm", False), out_init=self._out_init(), dtype=dtype,
                                   param_dtype=param_dtype, name=name, **kw)
 
     def attn_sublayer(self, name: str, x: jnp.ndarray, kv: jnp.ndarray | None,

@@ -130,21 +130,6 @@ class BottleneckBlock(nn.Module):
         return nn.relu(x + y)
 
 
-def coord_planes(shape: tuple[int, ...], dtype: Any) -> jnp.ndarray:
-    """[B,H,W,2] planes of the pixel centres' x and y, in [-1, 1] (CoordConv, Liu et al. 2018).
-
-    A convolution is translation-equivariant: without them the features say what is in a cell
-    but not where in the image the cell is, except through padding effects near the border.
-    Boxes are absolute coordinates, so a Guesser trained from scratch must otherwise learn
-    position from the padding; with them the stem sees it at every pixel.
-    """
-    b, h, w = shape[0], shape[1], shape[2]
-    ys = (jnp.arange(h, dtype=jnp.float32) + 0.5) / h * 2 - 1
-    xs = (jnp.arange(w, dtype=jnp.float32) + 0.5) / w * 2 - 1
-    planes = jnp.stack(jnp.broadcast_arrays(xs[None, :], ys[:, None]), axis=-1)
-    return jnp.broadcast_to(planes, (b, h, w, 2)).astype(dtype)
-
-
 class ResNet(nn.Module):
     """images [B,H,W,3] -> features [B, H/stride, W/stride, C] (see `resnet_stride/out_channels`)."""
 
@@ -153,7 +138,6 @@ class ResNet(nn.Module):
     num_stages: int = 4
     norm: str = "group"
     groups: int = 32  # GroupNorm groups at most (gcd with the channels)
-    coord_channels: bool = False  # CoordConv: append x and y planes in [-1, 1] to the input
     stem: str = "conv"  # one of STEMS
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
@@ -169,8 +153,6 @@ class ResNet(nn.Module):
         block_kind, counts = RESNET_SPECS[self.depth]
         block_cls = BottleneckBlock if block_kind == "bottleneck" else BasicBlock
         x = x.astype(self.dtype)
-        if self.coord_channels:
-            x = jnp.concatenate([x, coord_planes(x.shape, self.dtype)], axis=-1)
         if self.stem == "patch":
             if x.shape[1] % 4 or x.shape[2] % 4:
                 raise ValueError(f"the patch stem needs image sides divisible by 4, got {x.shape[1]}x{x.shape[2]}")

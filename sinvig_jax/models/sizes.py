@@ -50,7 +50,6 @@ def _base() -> ml_collections.ConfigDict:
     c.dec_layers = 4
     c.ffn_dim = 1024
     c.dropout = 0.1
-    c.attention_dropout = 0.0
     c.drop_path = 0.1
     c.normformer = True  # LN after attention, LN on FFN hidden, per-head scale
     c.resnet_depth = 50
@@ -87,7 +86,6 @@ def _base() -> ml_collections.ConfigDict:
     # marker and the context's closing quote (whose ids train fills into context_close)
     c.reply_words = False
     c.context_close = ()
-    c.coord_channels = False  # CoordConv x/y input planes for the ResNet (models/resnet.py)
     c.rel_pos_bias = False  # OFA's per-layer relative-position bias tables (models/layers.py)
     c.qk_norm = False  # RMSNorm on each head's queries and keys (models/layers.py)
     c.ffn_activation = "gelu"  # 'gelu' (tanh form) | 'relu2' (squared ReLU)
