@@ -3,11 +3,15 @@
 Uses data/tabletop/train.arrayrecord (+ tokenizer.model) when present, otherwise a few hundred
 tabletop-like records drawn with Pillow (96 px scenes of 3-7 coloured shapes, 0-5 Q/A turns):
 
-  python -m benchmarks.bench_input_pipeline [--records 400] [--seconds 8] [--workers 0 1 2]
+  python -m benchmarks.bench_input_pipeline [--records 400] [--seconds 8] [--workers 0 1 2] [--tfds]
   python -m benchmarks.bench_input_pipeline --config configs/tabletop_tiny.py [--config.k=v ...]
 
 --config measures a training config's own pipeline (its mixture, tasks, region targets, length buckets,
 image size) on its data.dir instead of the default one-source config below.
+
+--tfds also prepares the one-source config's record file as a TFDS dataset in a temporary dir
+(data_pipelines.tfds_records) and measures, in the same process, both readers' records/s (Records
+decoded in a random order) and the pipeline's examples/s with the `tfds:` key beside the file's.
 
 Prints one markdown row per worker count. The trainer consumes ~300-1000 examples/s on a 2-core box.
 """
@@ -89,6 +93,30 @@ def measure(config, tok, workers: int, seconds: float) -> tuple[float, float]:
     return rate, startup
 
 
+def read_rate(reader, seconds: float) -> float:
+    """Records decoded per second, in a fixed random order."""
+    order = np.random.default_rng(0).permutation(len(reader))
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        reader[int(order[n % len(order)])]
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def tfds_config(config, tmp: str):
+    """`config`'s one record file prepared as a TFDS dataset under tmp; the config reading it instead."""
+    from data_pipelines import tfds_records
+
+    (stem,) = dict(config.data.mixture)
+    t0 = time.perf_counter()
+    tfds_records.prepare([os.path.join(config.data.dir, f"{stem}.arrayrecord")], os.path.join(tmp, "tfds"), stem)
+    print(f"prepared {stem} as TFDS in {time.perf_counter() - t0:.1f} s")
+    c = config.copy_and_resolve_references()
+    c.data.mixture = {f"tfds:{tfds_records.BUILDER_NAME}/{stem}:{stem}": 1.0}
+    c.data.tfds_data_dir = os.path.join(tmp, "tfds")
+    return c
+
+
 def main(argv=None) -> int:
     argv, overrides = config_lib.split_config_args(sys.argv[1:] if argv is None else argv)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -96,7 +124,10 @@ def main(argv=None) -> int:
     p.add_argument("--records", type=int, default=400)
     p.add_argument("--seconds", type=float, default=8.0)
     p.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--tfds", action="store_true", help="also read the file as a prepared TFDS dataset")
     a = p.parse_args(argv)
+    if a.tfds and a.config:
+        p.error("--tfds measures the one-source config, not --config")
 
     real = "data/tabletop"
     with tempfile.TemporaryDirectory() as tmp:
@@ -115,11 +146,27 @@ def main(argv=None) -> int:
         m = config.model
         print(f"data: {what}; image {m.image_size}px, enc {m.max_enc_text_len}, dec {m.max_dec_len}, "
               f"batch {config.data.batch_size}; {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
-        print("| workers | examples/s | ms / batch of 32 | start-up s |")
-        print("|---|---|---|---|")
+        configs = {"file": config}
+        if a.tfds:
+            from data_pipelines import tfds_records
+
+            configs["tfds"] = tfds_config(config, tmp)
+            (stem,), (key,) = dict(config.data.mixture), dict(configs["tfds"].data.mixture)
+            readers = {"file": rec_lib.RecordReader(os.path.join(config.data.dir, f"{stem}.arrayrecord")),
+                       "tfds": tfds_records.TfdsRecords(key, configs["tfds"].data.tfds_data_dir)}
+            print("| reader | records/s |")
+            print("|---|---|")
+            for name, reader in readers.items():
+                print(f"| {name} | {read_rate(reader, a.seconds):.0f} |", flush=True)
+                reader.close()
+        col = "| source " if a.tfds else ""  # a column only when there are two
+        print(f"{col}| workers | examples/s | ms / batch of 32 | start-up s |")
+        print("|---" * (4 + bool(col)) + "|")
         for w in a.workers:
-            rate, startup = measure(config, tok, w, a.seconds)
-            print(f"| {w} | {rate:.0f} | {1000 * 32 / rate:.1f} | {startup:.1f} |", flush=True)
+            for name, c in configs.items():
+                rate, startup = measure(c, tok, w, a.seconds)
+                row = f"| {name} " if col else ""
+                print(f"{row}| {w} | {rate:.0f} | {1000 * 32 / rate:.1f} | {startup:.1f} |", flush=True)
     return 0
 
 

@@ -14,6 +14,7 @@ def base_config() -> ml_collections.ConfigDict:
 
     c.data = ml_collections.ConfigDict()
     c.data.dir = ""
+    c.data.tfds_data_dir = ""  # where `tfds:NAME[/CONFIG]:SPLIT` mixture keys are prepared ("" = TFDS's default)
     # {record file stem in data.dir: epochs per round}; weight 0 disables a source.
     c.data.mixture = {}
     c.data.val = ""

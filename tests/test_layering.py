@@ -28,7 +28,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
               "sinvig_jax.compile_cache", "sinvig_jax.metric_writers", "sinvig_jax.chunked", "data_pipelines._common",
               "data_pipelines.convert",
               "data_pipelines.detection", "data_pipelines.guesswhat", "data_pipelines.invig", "data_pipelines.refcoco",
-              "data_pipelines.visdial"), ("foundation",)),
+              "data_pipelines.visdial", "data_pipelines.tfds_records"), ("foundation",)),
     ("text", ("sinvig_jax.tokenizer", "sinvig_jax.prompts"), ("foundation", "host")),
     ("model", ("sinvig_jax.models", "sinvig_jax.models.*", "sinvig_jax.optim"), ("foundation", "host", "text")),
     ("configs", ("configs", "configs.*"), ("foundation", "model")),

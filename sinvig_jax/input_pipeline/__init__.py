@@ -25,7 +25,8 @@ Weight 0 disables a task. `expand_record` instead returns every enabled task's e
 All randomness of an example (task, turn k) is drawn from `np.random.default_rng((seed,
 crc32(source), epoch, record_index))`, so it is the same whatever the worker count or host.
 
-Mixture (`config.data.mixture`, {record file stem in data.dir: weight}): weights are EPOCHS PER
+Mixture (`config.data.mixture`, {record file stem in data.dir, or a `tfds:NAME[/CONFIG]:SPLIT` key
+naming a prepared TFDS split in data.tfds_data_dir (`_sources`): weight}): weights are EPOCHS PER
 ROUND (paper: generated data 1.0, other sources 0.1); weight 0 disables a source. Each source is
 shuffled with a fresh permutation per epoch (seeded by (shuffle_seed, source, epoch)), and the
 sources are interleaved by `grain.MapDataset.mix` with proportions w_i * len_i, so a round of
@@ -87,9 +88,9 @@ handler: `ocp.args.Composite(..., data=grain.checkpoint.CheckpointSave(it))` to 
 
 Layout (MaxText's input_pipeline/): this file is the one public face; the parts live in private modules,
 one concern each: `_tasks` (tasks and weights), `_examples` (examples per task), `_regions` (the
-grounding heads' targets), `_mixture` (mixture index, epoch shuffling, `_ToExample`, counters),
-`_buckets` (length buckets, batch shapes), `_state` (`TrainIterator`, file entries), `_train`
-(`make_train_iterator`), `_eval` (`make_eval_batches`).
+grounding heads' targets), `_sources` (record files and TFDS splits behind one reading interface, file
+entries), `_mixture` (mixture index, epoch shuffling, `_ToExample`, counters), `_buckets` (length buckets,
+batch shapes), `_state` (`TrainIterator`), `_train` (`make_train_iterator`), `_eval` (`make_eval_batches`).
 """
 
 import grain  # noqa: F401 (re-exported: tests reach grain's checkpoint handlers through it)
@@ -124,7 +125,8 @@ from sinvig_jax.input_pipeline._regions import (
     region_targets,
     relation_targets,
 )
-from sinvig_jax.input_pipeline._state import TrainIterator, file_entry
+from sinvig_jax.input_pipeline._sources import file_entry
+from sinvig_jax.input_pipeline._state import TrainIterator
 from sinvig_jax.input_pipeline._tasks import TASK_IDS, TASKS, task_weights, trained_tasks
 from sinvig_jax.input_pipeline._train import make_train_iterator
 

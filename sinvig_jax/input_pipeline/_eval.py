@@ -4,7 +4,6 @@ padded to whole batches (`valid` False on the padding)."""
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Sequence
 
 import numpy as np
@@ -13,6 +12,7 @@ from data_pipelines import records as rec_lib
 from sinvig_jax import tokenizer as tk
 from sinvig_jax.input_pipeline._examples import _expand
 from sinvig_jax.input_pipeline._mixture import _source_key
+from sinvig_jax.input_pipeline._sources import is_tfds, open_source, source_location
 from sinvig_jax.prompts import Task
 
 log = logging.getLogger("sinvig_jax.input_pipeline")  # the package's one logger
@@ -25,7 +25,8 @@ def _stack(examples: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
 def make_eval_batches(config, tokenizer: tk.Tokenizer, split: str, tasks: Sequence[Task | str] = (Task.GUESSER,),
                       max_examples: int | None = None, *, batch_size: int | None = None,
                       process_index: int = 0, process_count: int = 1) -> list[dict[str, np.ndarray]]:
-    """Deterministic eval batches of `data.dir/<split>.arrayrecord`, in file order, no shuffling.
+    """Deterministic eval batches of `data.dir/<split>.arrayrecord` (or of the TFDS split a `tfds:` key
+    names, `_sources`), in file order, no shuffling.
 
     Each valid labeled record gives one example per task in `tasks` that applies to it (stop: 'yes'
     and 'no'; the turn of questioner / oracle_answer / stop-'no' is drawn from (shuffle_seed, split,
@@ -37,9 +38,13 @@ def make_eval_batches(config, tokenizer: tk.Tokenizer, split: str, tasks: Sequen
     batch_size = int(batch_size or config.data.batch_size)
     if batch_size % process_count:
         raise ValueError(f"eval batch_size {batch_size} is not divisible by {process_count} processes")
-    path = os.path.join(config.data.dir, f"{split}.arrayrecord")
-    reader = rec_lib.RecordReader(path)
-    seed, key = int(config.data.shuffle_seed), _source_key(split)
+    path = source_location(config, split)
+    if is_tfds(split):
+        source = open_source(config, split)
+        reader, path, key_name = source.reader, source.path, source.seed_name
+    else:
+        reader, key_name = rec_lib.RecordReader(path), split
+    seed, key = int(config.data.shuffle_seed), _source_key(key_name)
     examples: list[dict[str, np.ndarray]] = []
     skipped = 0
     try:

@@ -1,11 +1,10 @@
-"""The training mixture: the sources of `config.data.mixture`, each reshuffled every epoch and
-interleaved by weight (`mixture_index`), an index -> example map (`_ToExample`), and the counter of
-skipped records (`_Counter`)."""
+"""The training mixture: the sources of `config.data.mixture` (record files or TFDS splits, `_sources`),
+each reshuffled every epoch and interleaved by weight (`mixture_index`), an index -> example map
+(`_ToExample`), and the counter of skipped records (`_Counter`)."""
 
 from __future__ import annotations
 
 import logging
-import os
 import sys
 import zlib
 from collections.abc import Sequence
@@ -17,6 +16,7 @@ import numpy as np
 from data_pipelines import records as rec_lib
 from sinvig_jax import tokenizer as tk
 from sinvig_jax.input_pipeline._examples import _Unlabeled, sample_example
+from sinvig_jax.input_pipeline._sources import RecordSource, open_source, source_location
 from sinvig_jax.input_pipeline._tasks import _source_tasks, task_weights
 
 log = logging.getLogger("sinvig_jax.input_pipeline")  # the package's one logger
@@ -33,13 +33,14 @@ def _source_key(name: str) -> int:
 
 
 def mixture_sources(config) -> list[tuple[str, float, str]]:
-    """Enabled (name, epochs per round, path) of `config.data.mixture`, sorted by name."""
+    """Enabled (name, epochs per round, location) of `config.data.mixture`, sorted by name: the location
+    is the record file `<data.dir>/<name>.arrayrecord`, or for a `tfds:` key the key itself."""
     out = []
     for name, w in sorted(dict(config.data.mixture).items()):
         if float(w) < 0:
             raise ValueError(f"config.data.mixture.{name}: negative weight {w}")
         if float(w) > 0:
-            out.append((name, float(w), os.path.join(config.data.dir, f"{name}.arrayrecord")))
+            out.append((name, float(w), source_location(config, name)))
     if not out:
         raise ValueError(f"config.data.mixture {dict(config.data.mixture)} enables no source")
     return out
@@ -100,9 +101,13 @@ def mixture_index(lengths: Sequence[int], weights: Sequence[float], seeds: Seque
 class _ToExample:
     """(source_id, record_index, epoch) -> example dict, or a reject marker (grain map; pickles to workers)."""
 
-    def __init__(self, names: Sequence[str], paths: Sequence[str], tok: tk.Tokenizer, config, seed: int):
-        self.names, self.paths = list(names), list(paths)
-        self.sources = [grain.sources.ArrayRecordDataSource([p]) for p in paths]
+    def __init__(self, names: Sequence[str], paths: Sequence[str | RecordSource], tok: tk.Tokenizer, config,
+                 seed: int):
+        # paths: each source's location (`mixture_sources`) or the source `open_source` opened from it
+        self.names = list(names)
+        self.sources = [p if not isinstance(p, str) else open_source(config, n, p)
+                        for n, p in zip(names, paths, strict=True)]
+        self.paths = [s.path for s in self.sources]
         self.tok, self.config, self.seed = tok, config, int(seed)
         unknown = set(_source_tasks(config)) - set(dict(config.data.mixture))  # weight 0 is known, off
         if unknown:
@@ -112,18 +117,16 @@ class _ToExample:
         for n, w in zip(self.names, self.weights, strict=True):
             if not w:
                 raise ValueError(f"no task enabled for mixture source {n!r} (config.data.tasks / source_tasks)")
-        self.keys = [_source_key(n) for n in self.names]
+        self.keys = [_source_key(s.seed_name) for s in self.sources]
 
     def __call__(self, item: np.ndarray) -> dict[str, Any]:
         sid, idx, epoch = (int(v) for v in item)
-        where = f"{self.names[sid]}.arrayrecord[{idx}]"
-        try:
-            raw = self.sources[sid][idx]
-        except (RuntimeError, OSError) as e:  # a chunk of the file does not read (Riegeli)
-            raise rec_lib.file_error(self.paths[sid], e) from e
+        source = self.sources[sid]
+        where = source.label(idx)
+        raw = source.raw(idx)  # a chunk that does not read: RecordFileError naming the file
         reject = {"source_id": np.int32(sid), "record_index": np.int32(idx)}
         try:
-            record = rec_lib.Record.from_bytes(raw)
+            record = source.decode(raw)
             rng = np.random.default_rng((self.seed, self.keys[sid], epoch, idx))
             record = rec_lib.pick_variant(record, rng)  # a polished game: one of its rewrites per example
             ex = sample_example(record, self.tok, self.config, rng, self.weights[sid])

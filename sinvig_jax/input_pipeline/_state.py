@@ -1,16 +1,14 @@
 """The training iterator and its checkpointable state: the grain position, the skipped-record counters
-and the source files it reads (`file_entry`), checked on resume."""
+and the source files it reads (`_sources.file_entry`), checked on resume."""
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import grain
 import numpy as np
 
-from sinvig_jax.fingerprint import file_fingerprint
 from sinvig_jax.input_pipeline._mixture import _COUNTS_KEY, COUNTER_NAMES
 
 
@@ -79,9 +77,3 @@ def _describe(entry: Mapping[str, Any] | None, other: Mapping[str, Any] | None =
     if same_size and "sample_sha256" in entry:  # the size alone would not tell them apart
         out += f" with sampled sha256 {entry['sample_sha256'][:16]}"
     return out
-
-
-def file_entry(path: str, records: int) -> dict[str, Any]:
-    """What a `TrainIterator` state records of one source file: its record count, size and
-    `file_fingerprint`."""
-    return {"records": int(records), "bytes": os.path.getsize(path), "sample_sha256": file_fingerprint(path)}

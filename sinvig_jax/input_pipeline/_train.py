@@ -7,11 +7,11 @@ import logging
 
 import grain
 
-from data_pipelines import records as rec_lib
 from sinvig_jax import tokenizer as tk
 from sinvig_jax.input_pipeline._buckets import _BucketedBatchIterDataset, batch_shapes, length_buckets
 from sinvig_jax.input_pipeline._mixture import _Counter, _source_key, _ToExample, mixture_index, mixture_sources
-from sinvig_jax.input_pipeline._state import TrainIterator, file_entry
+from sinvig_jax.input_pipeline._sources import check_seed_names, open_source
+from sinvig_jax.input_pipeline._state import TrainIterator
 
 log = logging.getLogger("sinvig_jax.input_pipeline")  # the package's one logger
 
@@ -46,18 +46,18 @@ def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int |
     batch = global_batch // process_count
     sources = mixture_sources(config)
     names = [n for n, _, _ in sources]
-    paths = [p for _, _, p in sources]
+    opened = [open_source(config, n, p) for n, _, p in sources]  # a record file or a TFDS split
+    paths = [s.path for s in opened]
     lengths = []
-    for path in paths:
-        reader = rec_lib.RecordReader(path)  # clear error for a missing or half-written file
-        lengths.append(len(reader))
-        reader.close()
+    for source in opened:
+        lengths.append(len(source))  # clear error for a missing or half-written file, an unknown TFDS split
         if not lengths[-1]:
-            raise ValueError(f"mixture source {path} holds no records")
+            raise ValueError(f"mixture source {source.path} holds no records")
+    check_seed_names(opened)
     seed = int(config.data.shuffle_seed)
     index = mixture_index(lengths, [w for _, w, _ in sources],
-                          [seed * 1_000_003 + _source_key(n) for n in names])
-    ds = index[process_index::process_count].map(_ToExample(names, paths, tokenizer, config, seed))
+                          [seed * 1_000_003 + _source_key(s.seed_name) for s in opened])
+    ds = index[process_index::process_count].map(_ToExample(names, opened, tokenizer, config, seed))
     threads = int(config.data.get("read_threads", 2))
     counter = _Counter(list(zip(names, paths, lengths, strict=True)))
     it = (ds.to_iter_dataset(grain.ReadOptions(num_threads=threads, prefetch_buffer_size=max(16, 2 * batch)))
@@ -79,7 +79,7 @@ def make_train_iterator(config, tokenizer: tk.Tokenizer, *, process_index: int |
         per_worker = 2 if buckets is None else max(2, buckets[0])
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=per_worker))
     train_it = TrainIterator(iter(it), [(n, w, ln) for (n, w, _), ln in zip(sources, lengths, strict=True)],
-                             {n: file_entry(p, ln) for n, p, ln in zip(names, paths, lengths, strict=True)})
+                             {n: s.entry(ln) for n, s, ln in zip(names, opened, lengths, strict=True)})
     log.info("mixture: %s (weights are epochs per round: a bigger file takes a bigger share)", ", ".join(
         f"{name} {n} records x {w:g} = {100 * w * n / train_it.examples_per_round:.1f}% of examples"
         for name, w, n in train_it.sources))
