@@ -261,8 +261,14 @@ def test_clear_errors_for_unknown_names_splits_and_dirs(prepared, catalog_dir, t
             continue
         with pytest.raises(tr.TfdsSourceError, match=pattern):
             tr.TfdsRecords(key, data_dir)
+    assert len(tr.TfdsRecords("tfds:sinvig_records/tiny:train[:10]", d)) == 10  # a TFDS slice
     # through the pipeline: the same error, before any batch
     c = tiny_train_config({"dir": str(tmp_path), "tokenizer": ""})
     c.data.mixture, c.data.source_tasks, c.data.tfds_data_dir = {"tfds:sinvig_records/tiny:test": 1.0}, {}, d
     with pytest.raises(tr.TfdsSourceError, match="Unknown split 'test'"):
+        ip.make_train_iterator(c, None, process_index=0, process_count=1)
+    # a file and its TFDS copy would draw the same shuffles: refused, naming both
+    c.data.dir = os.path.dirname(prepared["files"]["train"])
+    c.data.mixture = {"train": 1.0, "tfds:sinvig_records/tiny:train": 1.0}
+    with pytest.raises(ValueError, match="sources 'tfds:sinvig_records/tiny:train' and 'train' would be shuffled"):
         ip.make_train_iterator(c, None, process_index=0, process_count=1)
