@@ -77,10 +77,6 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.keep_ckpts = 3
     c.train.best_metric = "val/guesser_success"
     c.train.init_from = ""  # a checkpoint (workdir or step dir) whose params start a fresh run (train.warm_start)
-    # > 0: keep an exponential moving average of the parameters at this decay (train.ema_decay_at), which
-    # checkpoints serve to agents and evaluation (checkpoint.load_for_inference) and val reports as val/*
-    # (the trained weights as val_raw/*); a step input, so another decay compiles nothing new
-    c.train.ema_decay = 0.0
 
     c.mesh = ml_collections.ConfigDict()
     c.mesh.data = -1  # -1: all remaining devices

@@ -193,16 +193,16 @@ class Checkpointer:
     def step_dir(self, step: int) -> str:
         return os.path.join(str(self.last.directory), str(step))
 
-    def saved_config(self, step: int) -> dict[str, Any]:
+    def saved_config(self, step: int, *, keep_removed: bool = False) -> dict[str, Any]:
         """The config saved with checkpoint `step` (as JSON: a nested dict), checked against its checksum,
-        without the switches this version removed (`config_lib.drop_removed`)."""
+        without the switches this version removed (`config_lib.drop_removed`) unless `keep_removed`."""
         where = self.step_dir(step)
         config = dict(_read(where, lambda: self.last.restore(
             step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))).config)
         saved = _saved_digests(self.last, step, where)
         if saved is not None:
             verify(where, saved, config=config)
-        return drop_removed(config, where)
+        return config if keep_removed else drop_removed(config, where)
 
     def restore(self, step: int, abstract_state: Any) -> tuple[Any, Any]:
         """(state, data-iterator state) of checkpoint `step`, checked against their checksums."""
@@ -236,18 +236,18 @@ def resolve(path: str, which: str = "latest") -> tuple[str, int]:
     raise CheckpointNotFoundError(f"no checkpoint under {path!r} (expected {path}/checkpoints/<step>/state)")
 
 
-WEIGHTS = ("auto", "ema", "raw")
+WEIGHTS = ("auto", "raw")  # the callers' --weights: both serve the trained parameters
 
 
 def load_for_inference(path: str, *, which: str = "latest", weights: str = "auto"
                        ) -> tuple[ml_collections.ConfigDict, Any, int]:
     """(config, params pytree of numpy arrays, step) from a workdir, for agents and evaluation.
 
-    weights: 'auto' serves the moving average of the parameters where the run kept one
-    (train.ema_decay > 0), else the trained ones; 'ema' insists on the average; 'raw' takes the trained
-    parameters themselves."""
+    It serves the trained parameters, also of a checkpoint that holds a moving average of them (written
+    with train.ema_decay > 0, which this version removed). weights: one of WEIGHTS."""
     if weights not in WEIGHTS:
-        raise ValueError(f"weights must be one of {WEIGHTS}, got {weights!r}")
+        hint = " (the moving average of train.ema_decay, removed: checkpoints serve their trained parameters)"
+        raise ValueError(f"weights must be one of {WEIGHTS}, got {weights!r}" + (hint if weights == "ema" else ""))
     root, step = resolve(path, which)
     where = os.path.join(root, str(step))
     mngr = _manager(root, max_to_keep=None, read_only=True)
@@ -263,13 +263,10 @@ def load_for_inference(path: str, *, which: str = "latest", weights: str = "auto
     finally:
         mngr.close()
     config = ml_collections.ConfigDict(drop_removed(meta, where))
-    ema = state.get("ema_params")
-    if weights == "ema" and not ema:
-        raise ValueError(f"checkpoint {root}/{step} holds no moving average of its parameters (trained with "
-                         "train.ema_decay=0): load it with weights='raw' or 'auto'")
-    served = "ema" if ema and weights != "raw" else "raw"
-    log.info("loaded %s/%d: the %s parameters", root, step, "moving average of the" if served == "ema" else "trained")
-    variables = {"params": ema if served == "ema" else state["params"]}
+    if state.get("ema_params"):
+        log.warning("checkpoint %s: serving its trained parameters; the moving average of them it also holds "
+                    "(train.ema_decay) is not used", where)
+    variables = {"params": state["params"]}
     if state.get("batch_stats"):
         variables["batch_stats"] = state["batch_stats"]
     return config, jax.tree.map(lambda x: x, variables), step

@@ -143,14 +143,20 @@ def config_from_cli(config_spec: str, overrides: Sequence[str]) -> ml_collection
 # meant off. A checkpoint's saved config may still hold them: `drop_removed` takes them out.
 REMOVED_FIELDS: dict[str, dict[str, Any]] = {
     "data": {"hflip": 0.0, "negation_guesser_weight": 1.0, "near_words": "labels"},
-    "train": {"task_loss_weights": {}},
+    "train": {"task_loss_weights": {}, "ema_decay": 0.0},
     "optim": {"muon_weight_decay": 0.0},
 }
-# Removed model switches change the parameters when on: such a checkpoint cannot be rebuilt.
-REMOVED_MODEL_FIELDS: dict[str, Any] = {"coord_channels": False, "attention_dropout": 0.0}
+# Removed model switches change the model when on (all but attention_dropout its parameters): such a
+# checkpoint is refused, since today's code cannot rebuild what trained it.
+REMOVED_MODEL_FIELDS: dict[str, Any] = {
+    "coord_channels": False, "attention_dropout": 0.0, "image_layers": 0, "attribute_heads": "final",
+    "turn_embed": 0, "question_embed": False, "reply_words": False, "context_close": (),
+}
 
 
-def _is_off(value: Any, off: Any) -> bool:
+def is_off(value: Any, off: Any) -> bool:
+    """Whether a removed switch's saved `value` is its `off` value (an empty sequence or mapping, or None,
+    where off is one of those; a value as read back from JSON)."""
     empty = (None, (), [], {})
     return value == off or (off in empty and value in empty)
 
@@ -173,11 +179,11 @@ def drop_removed(config: dict[str, Any], where: str) -> dict[str, Any]:
             if key not in node:
                 continue
             value = node.pop(key)
-            if section == "model" and not _is_off(value, off):
+            if section == "model" and not is_off(value, off):
                 raise ConfigError(f"{where}: its config has model.{key}={value!r}, a switch this version removed "
                                   "(measured not to help, docs/EXPERIMENTS.md): its parameters do not fit today's "
                                   "model; load it with the version that trained it")
-            dropped.append(f"{section}.{key}" + ("" if _is_off(value, off) else f"={value!r}"))
+            dropped.append(f"{section}.{key}" + ("" if is_off(value, off) else f"={value!r}"))
     if dropped:
         logging.getLogger("sinvig_jax.config_lib").warning(
             "%s: dropping removed config fields %s (switches measured not to help)", where, ", ".join(dropped))

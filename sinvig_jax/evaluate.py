@@ -401,8 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--oracle", help="workdir of the Oracle")
     p.add_argument("--which", default="latest", choices=("latest", "best"), help="checkpoint of each workdir")
     p.add_argument("--weights", default="auto", choices=WEIGHTS,
-                   help="auto: the moving average of the parameters where the run kept one (train.ema_decay), "
-                        "else the trained ones; raw: the trained ones")
+                   help="the trained parameters (auto and raw alike)")
     p.add_argument("--data", help="record directory (default: the Guesser checkpoint's config.data.dir)")
     p.add_argument("--split", default="test", help="record file stem: test, val, hri, ...")
     p.add_argument("--out", required=True, help="results JSON; the markdown goes next to it (.md)")

@@ -2,8 +2,7 @@
 
 `load(workdir)` decides the three things a model for inference needs, by one rule:
 
-* config and weights: `checkpoint.load_for_inference` (latest or best step; the moving average of the
-  parameters where the run kept one, unless `weights='raw'`);
+* config and weights: `checkpoint.load_for_inference` (latest or best step; its trained parameters);
 * the tokenizer (`resolve_tokenizer_path`): the one given, else the config's `tokenizer.path`; a relative
   path is tried from the working directory, then from the checkpoint directory; failing both, the data
   directory's `tokenizer.model` (the one a generated world ships with) when a data directory is given;
@@ -91,21 +90,16 @@ def load(checkpoint_dir: str, *, tokenizer_path: str | None = None, data_dir: st
 
 
 def resolve_turn_markers(config: ml_collections.ConfigDict, tokenizer: Any) -> None:
-    """With model.turn_embed, reply_embed or question_embed, fills model.turn_markers (and with
-    model.reply_words model.context_close) from the tokenizer (saved with the checkpoint's config, so
-    agents and evaluation rebuild the same model), or checks the ones given against it."""
+    """With model.reply_embed, fills model.turn_markers from the tokenizer (saved with the checkpoint's
+    config, so agents and evaluation rebuild the same model), or checks the ones given against it."""
     from sinvig_jax.models.encdec import needs_turn_markers
 
     if not needs_turn_markers(config.model):
         return
-
-    def fill_or_check(key: str, ids: tuple, is_not: str) -> None:  # ids: (nested) tuples of token ids
-        given, want = (json.loads(json.dumps(x)) for x in (list(config.model.get(key, ())), ids))
-        if not given:
-            config.model[key] = ids
-        elif given != want:
-            raise ValueError(f"model.{key} {given} {is_not} {want} ({config.tokenizer.path})")
-
-    fill_or_check("turn_markers", prompts.speaker_markers(tokenizer), "are not this tokenizer's speaker markers")
-    if config.model.get("reply_words", False):
-        fill_or_check("context_close", prompts.context_close(tokenizer), "is not this tokenizer's closing quote")
+    ids = prompts.speaker_markers(tokenizer)
+    given, want = (json.loads(json.dumps(x)) for x in (list(config.model.get("turn_markers", ())), ids))  # as lists
+    if not given:
+        config.model.turn_markers = ids
+    elif given != want:
+        raise ValueError(f"model.turn_markers {given} are not this tokenizer's speaker markers {want} "
+                         f"({config.tokenizer.path})")

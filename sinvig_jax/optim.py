@@ -95,7 +95,7 @@ def muon_dimension_numbers(params: Any) -> Any:
         module = names[-2]
         if names[0] == "resnet":
             base = _CONV
-        elif any(n.startswith(("layer_", "image_layer_")) or n in ("layers", "image_layers") for n in names):
+        elif any(n.startswith("layer_") or n == "layers" for n in names):
             base = _MUON_MODULES.get(module, _DENSE)
         elif module == "image_proj":
             base = _DENSE

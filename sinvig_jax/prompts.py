@@ -108,7 +108,7 @@ def encode_prompt(tok: tk.Tokenizer, prompt: Prompt, max_len: int) -> np.ndarray
     tail: list[int] = []
     if prompt.task not in NO_CONTEXT_TASKS:
         head += tok.encode('\n#context: "')
-        tail += list(context_close(tok))
+        tail += tok.encode('"')  # the context's closing quote
     if prompt.region_bins is not None:
         tail += tok.encode("\n#region: ") + [b + tk.BIN_OFFSET for b in prompt.region_bins]
     tail.append(tk.EOS_ID)
@@ -133,14 +133,8 @@ def encode_prompt(tok: tk.Tokenizer, prompt: Prompt, max_len: int) -> np.ndarray
 def speaker_markers(tok: tk.Tokenizer) -> tuple[tuple[int, ...], ...]:
     """The token ids of "human:" and "agent:" as `encode_prompt` writes them at the start of every
     utterance (each utterance is encoded on its own, so its marker always tokenizes the same way):
-    what `model.turn_markers` holds for `model.turn_embed`."""
+    what `model.turn_markers` holds for `model.reply_embed`."""
     return tuple(tuple(tok.encode(f"{sp}:")) for sp in (HUMAN, AGENT))
-
-
-def context_close(tok: tk.Tokenizer) -> tuple[int, ...]:
-    """The token ids with which `encode_prompt` closes the dialogue context (its closing quote): what
-    `model.context_close` holds for `model.reply_words`."""
-    return tuple(tok.encode('"'))
 
 
 def detection_target(labels: Sequence[str], bins: np.ndarray) -> list[tuple[str, tuple[int, ...]]]:

@@ -92,8 +92,6 @@ def analytic_transformer_flops(c: Any, enc_len: int, dec_len: int) -> float:
     grid = c.image_size // resnet_stride(c.resnet_stages)
     s = grid * grid + enc_len
     enc = c.enc_layers * (2 * s * (4 * d * d + 2 * d * f) + 4 * s * s * d)
-    n = grid * grid  # the image-only layers (model.image_layers) see the image tokens alone
-    enc += c.get("image_layers", 0) * (2 * n * (4 * d * d + 2 * d * f) + 4 * n * n * d)
     dec = c.dec_layers * (2 * dec_len * (4 * d * d + 2 * d * f) + 4 * dec_len * dec_len * d
                           + 2 * s * 2 * d * d + 4 * dec_len * s * d)
     image_proj = 2 * grid * grid * d * resnet_out_channels(c.resnet_depth, c.resnet_width,

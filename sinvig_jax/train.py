@@ -95,26 +95,9 @@ class TrainState:
     opt_state: Any
     batch_stats: Any  # {} unless the ResNet uses BatchNorm
     nonfinite: jax.Array  # count of skipped non-finite updates (checked on the host at log time)
-    ema_params: Any = dataclasses.field(default_factory=dict)  # {} unless train.ema_decay > 0 (ema_decay_at)
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-
-def ema_decay(config: ml_collections.ConfigDict) -> float:
-    """`train.ema_decay` (0 = no moving average of the parameters), checked to lie in [0, 1)."""
-    d = float(config.train.get("ema_decay", 0.0) or 0.0)
-    if not 0.0 <= d < 1.0:
-        raise ValueError(f"train.ema_decay must be in [0, 1) (0 = off), got {d}")
-    return d
-
-
-def ema_decay_at(decay: jax.Array, step: jax.Array) -> jax.Array:
-    """The moving average's decay after `step` updates: min(decay, (1 + step) / (10 + step)), the warmup
-    of TensorFlow's ExponentialMovingAverage(num_updates=...), so that the first updates' weights, far from
-    the trained ones, do not linger in the average of a short run."""
-    t = step.astype(jnp.float32)
-    return jnp.minimum(decay, (1.0 + t) / (10.0 + t))
 
 
 def make_train_step(model, tx: optax.GradientTransformation, schedule, config: ml_collections.ConfigDict):
@@ -130,13 +113,12 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
     # the loss: the token loss plus the weighted region heads' terms (`loss_terms`); the weights are
     # constants of the step unless `hp` brings them (losses.loss_hparams)
     const_weights = losses.loss_hparams(config)
-    const_ema = ema_decay(config)  # > 0: the state carries ema_params (init_state), updated every step
 
     def train_step(state: TrainState, batch: dict[str, jax.Array], hp: dict[str, jax.Array] | None = None
                    ) -> tuple[TrainState, dict[str, jax.Array]]:
         # hp (optim.hparams as arrays, and losses.loss_hparams if the caller adds them): the rates, the schedule's
         # numbers and the loss weights as inputs of the compiled step, not constants in it (one program
-        # for a sweep's arms); None: those of `tx` / `schedule` / the config. hp["ema_decay"] likewise.
+        # for a sweep's arms); None: those of `tx` / `schedule` / the config.
         tx_, schedule_ = (tx, schedule) if hp is None else optim.make_optimizer(config.optim, 0, hp)
         lw = hp if hp is not None and "loss_word" in hp else const_weights
         term_weights = {"token": 1.0, **{t: lw[f"loss_{t}"] for t in losses.LOSS_TERM_WEIGHTS}}
@@ -175,17 +157,10 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
         ok = (jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(optax.tree.norm(new_params))
               & all_finite(new_opt) & all_finite(new_stats))
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)  # noqa: E731
-        new_params = keep(new_params, state.params)
-        ema = state.ema_params
-        if const_ema:  # a skipped (non-finite) step leaves the average as it was
-            d = ema_decay_at(hp["ema_decay"] if hp is not None and "ema_decay" in hp else const_ema, state.step)
-            d = jnp.where(ok, d, 1.0)
-            ema = jax.tree.map(lambda e, p: (d * e.astype(jnp.float32) + (1 - d) * p.astype(jnp.float32)
-                                             ).astype(e.dtype), ema, new_params)
-        new_state = TrainState(step=state.step + 1, params=new_params,
+        new_state = TrainState(step=state.step + 1, params=keep(new_params, state.params),
                                opt_state=keep(new_opt, state.opt_state),
                                batch_stats=keep(new_stats, state.batch_stats),
-                               nonfinite=state.nonfinite + (~ok).astype(jnp.int32), ema_params=ema)
+                               nonfinite=state.nonfinite + (~ok).astype(jnp.int32))
         loss_k, w_k = losses.task_sums(tok_loss, weights, batch["task_id"])
         corr_k, _ = losses.task_sums(correct, weights, batch["task_id"])
         metrics = {"loss": loss, "accuracy": correct.sum() / jnp.maximum(weights.sum(), 1.0),
@@ -201,13 +176,11 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
 def init_state(model, tx, config: ml_collections.ConfigDict, rng: jax.Array) -> TrainState:
     from sinvig_jax.models.encdec import init_variables
 
+    del config  # the state's layout follows from the model and the optimiser alone
     variables = init_variables(model, rng)
     params = variables["params"]
-    # the moving average starts at the initial weights (its warmup, ema_decay_at, soon forgets them)
-    ema = jax.tree.map(jnp.copy, params) if ema_decay(config) else {}
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
-                      batch_stats=variables.get("batch_stats", {}), nonfinite=jnp.zeros((), jnp.int32),
-                      ema_params=ema)
+                      batch_stats=variables.get("batch_stats", {}), nonfinite=jnp.zeros((), jnp.int32))
 
 
 def warm_start(state: TrainState, path: str, shardings: TrainState) -> TrainState:
@@ -235,8 +208,7 @@ def warm_start(state: TrainState, path: str, shardings: TrainState) -> TrainStat
             lambda k, old, sh, got=got: jax.device_put(np.asarray(got[keystr(k)], old.dtype), sh),
             ours, getattr(shardings, name))
     log.info("initialised params from %s (step %d); optimiser state and step start fresh", path, step)
-    ema = jax.tree.map(jnp.copy, loaded["params"]) if state.ema_params else {}
-    return dataclasses.replace(state, params=loaded["params"], batch_stats=loaded["batch_stats"], ema_params=ema)
+    return dataclasses.replace(state, params=loaded["params"], batch_stats=loaded["batch_stats"])
 
 
 def state_shardings(abstract_state: TrainState, mesh) -> TrainState:
@@ -251,27 +223,29 @@ def state_shardings(abstract_state: TrainState, mesh) -> TrainState:
 def check_resumable(saved: dict[str, Any], config: ml_collections.ConfigDict, workdir: str, step: int) -> None:
     """Raises ValueError when the workdir's checkpoint was trained with another model config.
 
+    `saved` is the checkpoint's config as saved (`Checkpointer.saved_config(step, keep_removed=True)`).
     Resuming restores the parameters into this config's model, so a changed `model` field (a width,
     a head, the image size) would either fail deep inside the checkpoint library or, for fields that
     leave the shapes alone, silently continue a different model. Fields present in only one of the
-    two (a config from an older version) are not compared. Nor is another optimiser (`optim.name`):
-    its state has another structure, nor a moving average turned on or off (`train.ema_decay` 0 against
-    > 0). Other sections (steps, data, the optimiser's settings) may change
-    between runs, e.g. a longer schedule; the data's files may not (`TrainIterator.set_state` refuses
-    a saved position on other files)."""
+    two (a config from an older version) are not compared; a removed model switch that was on is refused
+    (`config_lib.drop_removed`). Nor is another optimiser (`optim.name`): its state has another
+    structure, nor a state with a moving average of the parameters (`train.ema_decay` > 0, removed).
+    Other sections (steps, data, the optimiser's settings) may change between runs, e.g. a longer
+    schedule; the data's files may not (`TrainIterator.set_state` refuses a saved position on other
+    files)."""
     name_then, name_now = saved.get("optim", {}).get("name"), config.optim.get("name")
     if name_then is not None and name_then != name_now:
         raise ValueError(f"workdir {workdir!r} holds a checkpoint (step {step}) trained with optim.name="
                          f"{name_then!r}, whose state does not fit optim.name={name_now!r}; resume it with "
                          f"--config.optim.name={name_then} or start a new --workdir (train.init_from= starts "
                          f"from its weights with a fresh optimiser)")
-    ema_then, ema_now = float(saved.get("train", {}).get("ema_decay", 0.0) or 0.0), ema_decay(config)
-    if bool(ema_then) != bool(ema_now):  # another decay > 0 is fine (a step input); on / off is another state
-        raise ValueError(f"workdir {workdir!r} holds a checkpoint (step {step}) trained with train.ema_decay="
-                         f"{ema_then}, whose state {'holds a' if ema_then else 'has no'} moving average of the "
-                         f"parameters, and train.ema_decay={ema_now} {'needs' if ema_now else 'has no place for'} "
-                         f"one; resume it with --config.train.ema_decay={ema_then} or start a new --workdir "
-                         f"(train.init_from= starts from its weights)")
+    ema = float(saved.get("train", {}).get("ema_decay", 0.0) or 0.0)
+    if ema:
+        raise ValueError(f"workdir {workdir!r} holds a checkpoint (step {step}) trained with train.ema_decay={ema}, "
+                         "a moving average of the parameters that this version removed: its train state does not "
+                         "resume here. Start a new --workdir (train.init_from= starts from its trained weights) or "
+                         "resume it with the version that trained it")
+    saved = config_lib.drop_removed(saved, f"workdir {workdir!r}, checkpoint step {step}")
     now = json.loads(config.model.to_json_best_effort())
     before = saved.get("model", {})
     diff = {k: (before[k], now[k]) for k in sorted(set(before) & set(now)) if before[k] != now[k]}
@@ -364,7 +338,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     start = ckpt.latest_step()
     budget_fixed = False  # a resumed run keeps the length its budget set (see train.time_budget_s)
     if start is not None:
-        saved = ckpt.saved_config(start)
+        saved = ckpt.saved_config(start, keep_removed=True)  # as saved: train.ema_decay tells the state's entries
         check_resumable(saved, config, workdir, start)
         if budget:
             total_steps = min(max_steps, int(saved.get("train", {}).get("total_steps", max_steps)))
@@ -373,9 +347,10 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
         abstract_sharded = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
                                         abstract, shardings)
         target = abstract_sharded.as_dict()
-        if "ema_decay" not in saved.get("train", {}):  # a checkpoint from before train.ema_decay: no such entry
-            target.pop("ema_params")  # (check_resumable refused it with the average on)
+        if "ema_decay" in saved.get("train", {}):  # written with train.ema_decay=0: an empty ema_params entry
+            target["ema_params"] = {}  # (check_resumable refused one with the average on)
         restored, data_state = ckpt.restore(start, target)
+        restored.pop("ema_params", None)
         state = TrainState(**restored)
         train_iter.set_state(data_state)
         log.info("resumed from step %d", start)
@@ -388,15 +363,12 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
     log.info("model %s: %.2fM parameters", config.model.get("variant", ""), n_params / 1e6)
 
     replicated = NamedSharding(mesh, P())
-    ema = ema_decay(config)
-    ema_on = bool(ema)
-    # the loss weights (losses.loss_hparams) and the moving average's decay: inputs of the step beside optim.hparams
-    step_inputs = losses.loss_hparams(config) | ({"ema_decay": np.float32(ema)} if ema_on else {})
+    step_inputs = losses.loss_hparams(config)  # the loss weights: inputs of the step beside optim.hparams
 
     def run_hparams(total: int) -> dict[str, jax.Array]:
-        """optim.hparams for a run of `total` steps (the warmup of train.total_steps), the loss weights and
-        the average's decay, as replicated arrays: the compiled step takes them as inputs, so a length a time
-        budget sets, or another rate, weight or decay, compiles nothing."""
+        """optim.hparams for a run of `total` steps (the warmup of train.total_steps) and the loss weights, as
+        replicated arrays: the compiled step takes them as inputs, so a length a time budget sets, or another
+        rate or weight, compiles nothing."""
         h = optim.hparams(config.optim, total, warmup_of=max_steps) | step_inputs
         return {k: jax.make_array_from_callback(np.shape(v), replicated, lambda i, v=v: np.asarray(v)[i])
                 for k, v in h.items()}
@@ -421,15 +393,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, stop_after: int | 
         eval_every = 0
 
     def run_eval(state) -> dict[str, float]:
-        """val/* of the model a checkpoint serves (the moving average when train.ema_decay > 0), and then
-        val_raw/* of the trained weights themselves, which say what the average adds."""
+        """val/* of the trained weights."""
         stats = {"batch_stats": state.batch_stats} if state.batch_stats else {}
-        out = evaluate_val({"params": state.ema_params if ema_on else state.params, **stats}, eval_step, grounder,
-                           val_batches, tok_batches)
-        if ema_on:
-            raw = evaluate_val({"params": state.params, **stats}, eval_step, grounder, val_batches, tok_batches)
-            out |= {k.replace("val/", "val_raw/", 1): v for k, v in raw.items()}
-        return out
+        return evaluate_val({"params": state.params, **stats}, eval_step, grounder, val_batches, tok_batches)
 
     # -- loop -------------------------------------------------------------------------------------
     # rows of steps after the checkpoint resumed from were written by a run that died before saving them:

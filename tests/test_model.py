@@ -426,103 +426,12 @@ def test_qk_norm_relu2_and_zero_init_out(batch):
         FeedForward(16, activation="swish").init(jax.random.key(1), x)
 
 
-def test_image_stage_and_attribute_heads(batch):
-    """model.image_layers runs image-only layers before the text joins (named image_layer_{i}, on
-    Muon, stacked as image_layers under scan with the same logits), and attribute_heads='image' makes
-    the word, box, rank and near heads read that stage: they no longer depend on the prompt, while the
-    pointer and candidate heads still do. With the default 'final' they do depend on it; an unknown
-    place is refused by name."""
-    from sinvig_jax import optim
-
-    images, enc, dec = batch
-    other = jnp.where(enc > 0, (enc + 7) % (VOCAB - 4) + 4, 0)  # another prompt, same padding
-    heads = dict(region_heads=True, candidate_head=True, relation_head=True, dropout=0.0, drop_path=0.0,
-                 vocab_size=1104)  # the region heads' targets are location bins
-    outs = {}
-    for where, layers in (("final", 0), ("image", 1)):
-        model = build_model(tiny_config(**heads, image_layers=layers, attribute_heads=where))
-        params = jax.jit(lambda r, m=model: init_variables(m, r))(jax.random.key(0, impl="rbg"))["params"]
-        rng = np.random.default_rng(0)  # zero-initialised branches aside, every head sees its input
-        params = jax.tree.map(lambda x, g=rng: x + 0.05 * jnp.asarray(g.normal(size=x.shape), x.dtype), params)
-        run = jax.jit(lambda p, t, m=model: m.apply({"params": p}, images, t, dec, method=m.forward_with_regions))
-        outs[where] = [run(params, t) for t in (enc, other)]
-        plain = jax.jit(lambda p, m=model: m.apply({"params": p}, images, enc, dec))(params)
-        assert max_diff(plain, outs[where][0][0]) < 1e-5  # inference is the same model
-        if layers:
-            assert {"image_layer_0", "image_stage_ln"} <= set(params["encoder"])
-            dims = optim.muon_dimension_numbers(params)["encoder"]["image_layer_0"]
-            assert dims["self_attn"]["query"]["kernel"] is not None and dims["ffn"]["wi"]["kernel"] is not None
-            scanned = build_model(tiny_config(**heads, image_layers=layers, attribute_heads=where, scan=True))
-            stacked = stack_layer_params(params)
-            assert "image_layers" in stacked["encoder"] and "image_layer_0" not in stacked["encoder"]
-            out = jax.jit(lambda p, m=scanned: m.apply({"params": p}, images, enc, dec))(stacked)
-            assert max_diff(out, plain) < 1e-5
-        else:
-            assert not {"image_layer_0", "image_stage_ln"} & set(params["encoder"])
-    # (logits, words, bins, target, cand, rank, near) for the two prompts
-    for i in (1, 2, 5, 6):  # words, bins, rank, near
-        assert max_diff(outs["image"][0][i], outs["image"][1][i]) == 0.0
-        assert max_diff(outs["final"][0][i], outs["final"][1][i]) > 1e-4
-    for i in (0, 3, 4):  # logits, pointer, candidates
-        assert max_diff(outs["image"][0][i], outs["image"][1][i]) > 1e-4
-    bad = build_model(tiny_config(**heads, attribute_heads="middle"))
-    with pytest.raises(ValueError, match=r"model.attribute_heads must be one of \('final', 'image'\), got 'middle'"):
-        jax.eval_shape(lambda r: init_variables(bad, r), jax.random.key(0))
-
-
-def test_turn_embeddings_mark_each_utterance_by_recency_and_speaker(tokenizer):
-    """model.turn_embed: every context token gets its utterance's recency (1 = the newest, capped) and
-    speaker (1 human, 2 agent), found from the markers `encode_prompt` puts before each utterance; the
-    header gets 0. The model then has the two tables and uses them; without markers it says what is
-    missing, and train fills them from the tokenizer or refuses another tokenizer's."""
-    import ml_collections
-
-    from sinvig_jax import prompts
-    from sinvig_jax.models.encdec import utterance_ids
-    from sinvig_jax.train import resolve_turn_markers
-
-    turns = [("is it the one on the left?", "no"), ("what colour?", "red")]
-    prompt = prompts.build_prompt("guesser", request="pass me the cup", turns=turns)
-    ids = prompts.encode_prompt(tokenizer, prompt, 128)  # room for every turn
-    markers = prompts.speaker_markers(tokenizer)
-    recency, speaker = (np.asarray(a)[0] for a in utterance_ids(jnp.asarray(ids)[None], markers, 8))
-    pieces = [tokenizer.encode(f"{sp}: {u}") for sp, u in prompt.utterances]
-    start = len(ids) - 1 - len(tokenizer.encode('"')) - sum(map(len, pieces))  # the body ends with '"', EOS
-    assert not recency[:start].any() and not speaker[:start].any()
-    want_r = np.concatenate([np.full(len(p), len(pieces) - i) for i, p in enumerate(pieces)])
-    want_s = np.concatenate([np.full(len(p), 1 if sp == prompts.HUMAN else 2)
-                             for p, (sp, _) in zip(pieces, prompt.utterances, strict=True)])
-    body = slice(start, start + len(want_r))
-    np.testing.assert_array_equal(recency[body], want_r)
-    np.testing.assert_array_equal(speaker[body], want_s)
-    assert (recency[body.stop:] == 1).all() and (speaker[body.stop:] == 1).all()  # closing quote, EOS
-    capped, _ = utterance_ids(jnp.asarray(ids)[None], markers, 2)
-    assert int(np.asarray(capped)[0, start]) == 2  # the request is 5th newest, capped at 2
-
-    cfg = tiny_config(turn_embed=4, turn_markers=markers, vocab_size=tokenizer.vocab_size, max_enc_text_len=128)
-    model = build_model(cfg)
-    params = jax.jit(lambda r: init_variables(model, r))(jax.random.key(0))["params"]
-    assert params["encoder"]["utterance_pos"].shape == (5, 32) and params["encoder"]["speaker_embed"].shape == (3, 32)
-    images = jnp.zeros((1, IMG, IMG, 3))
-    run = jax.jit(lambda p: model.apply({"params": p}, images, jnp.asarray(ids)[None], jnp.ones((1, 4), jnp.int32)))
-    moved = dict(params, encoder=dict(params["encoder"], speaker_embed=jax.random.normal(jax.random.key(1), (3, 32))))
-    assert max_diff(run(params), run(moved)) > 1e-4
-    with pytest.raises(ValueError, match="model.turn_embed needs model.turn_markers"):
-        init_variables(build_model(tiny_config(turn_embed=4)), jax.random.key(0))
-
-    config = ml_collections.ConfigDict({"model": tiny_config(turn_embed=4), "tokenizer": {"path": "tok.model"}})
-    resolve_turn_markers(config, tokenizer)
-    assert [list(m) for m in config.model.turn_markers] == [list(m) for m in markers]
-    config.model.turn_markers = ((7, 8), (9, 8))
-    with pytest.raises(ValueError, match=r"model.turn_markers \[\[7, 8\], \[9, 8\]\] are not this tokenizer's"):
-        resolve_turn_markers(config, tokenizer)
-
-
 def test_reply_embedding_gives_each_question_its_answer(tokenizer, capsys):
     """model.reply_embed: every token of an utterance gets the mean embedding of the next utterance
     (a question its answer), zero for the newest utterance and the header; the model adds it through a
     projection that starts at zero, so flipping an answer changes the question's encoding once the
-    projection has moved. train fills the markers for it as for turn_embed."""
+    projection has moved. Without markers the model says what is missing; train fills them from the
+    tokenizer, or refuses another tokenizer's."""
     import ml_collections
 
     from sinvig_jax import prompts
@@ -534,8 +443,12 @@ def test_reply_embedding_gives_each_question_its_answer(tokenizer, capsys):
     ids = jnp.asarray(prompts.encode_prompt(tokenizer, prompt, 128))[None]
     markers = prompts.speaker_markers(tokenizer)
     embeds = jax.random.normal(jax.random.key(0), (1, ids.shape[1], 8))
-    index = np.asarray(utterance_index(ids, markers)[0])[0]
-    assert index.max() == 5 and (np.diff(index) >= 0).all()
+    index = np.asarray(utterance_index(ids, markers))[0]
+    pieces = [tokenizer.encode(f"{sp}: {u}") for sp, u in prompt.utterances]  # each utterance opens with its marker
+    want_index = np.concatenate([np.full(len(p), i + 1) for i, p in enumerate(pieces)])
+    start = ids.shape[1] - 1 - len(tokenizer.encode('"')) - len(want_index)  # the body ends with '"', EOS
+    assert not index[:start].any() and (index[start + len(want_index):] == 5).all()  # header; closing quote, EOS
+    np.testing.assert_array_equal(index[start:start + len(want_index)], want_index)
     reply = np.asarray(reply_means(embeds, ids, markers))[0]
     e = np.asarray(embeds)[0]
     for u in range(1, 5):  # utterance u carries the mean of utterance u + 1
@@ -543,45 +456,22 @@ def test_reply_embedding_gives_each_question_its_answer(tokenizer, capsys):
         got = reply[index == u]
         np.testing.assert_allclose(got, np.broadcast_to(want, got.shape), rtol=1e-5, atol=1e-6)
     assert not reply[index == 5].any() and not reply[index == 0].any()
-    back = np.asarray(reply_means(embeds, ids, markers, -1))[0]  # model.question_embed: what it replies to
-    for u in range(2, 6):
-        got = back[index == u]
-        want = e[index == u - 1].mean(axis=0)
-        np.testing.assert_allclose(got, np.broadcast_to(want, got.shape), rtol=1e-5, atol=1e-6)
-    assert not back[index == 1].any() and not back[index == 0].any()
     padded = jnp.pad(ids, ((0, 0), (0, 4)))
     with_pad = reply_means(jnp.pad(embeds, ((0, 0), (0, 4), (0, 0))), padded, markers)
     np.testing.assert_allclose(np.asarray(with_pad)[0, :ids.shape[1]], reply, rtol=1e-5, atol=1e-6)  # no pad in any
 
-    # model.reply_words: the means over the words alone, without "human:" / "agent:", and for the newest
-    # utterance without the closing quote and EOS; so "no" carries exactly the embedding of "no"
-    close = prompts.context_close(tokenizer)
-    words = np.asarray(reply_means(embeds, ids, markers, close=close))[0]
-    flat = np.asarray(ids)[0]
-    for u, text in ((1, "is it red?"), (2, "no"), (3, "is it on the left?"), (4, "yes")):
-        want_ids = tokenizer.encode(text)
-        pos = np.flatnonzero(index == u + 1)
-        at = [p for p in pos if p - pos[0] >= len(markers[u % 2])][:len(want_ids)]
-        assert list(flat[at]) == want_ids  # the words of utterance u + 1 follow its marker
-        got = words[index == u]
-        np.testing.assert_allclose(got, np.broadcast_to(e[at].mean(axis=0), got.shape), rtol=1e-5, atol=1e-6)
-    assert not words[index == 5].any() and not words[index == 0].any()
-    with pytest.raises(ValueError, match="needs model.context_close"):
-        reply_means(embeds, ids, markers, close=())
     short = ids[:, :1]  # a row shorter than the markers holds no utterance
-    assert not np.asarray(utterance_index(short, markers)[0]).any()
-    assert not np.asarray(reply_means(embeds[:, :1], short, markers, close=close)).any()
+    assert not np.asarray(utterance_index(short, markers)).any()
+    assert not np.asarray(reply_means(embeds[:, :1], short, markers)).any()
 
     flipped = prompts.build_prompt("guesser", request="pass me the cup", turns=[("is it red?", "yes"), turns[1]])
     ids2 = jnp.asarray(prompts.encode_prompt(tokenizer, flipped, 128))[None]
     assert ids2.shape == ids.shape
-    cfg = tiny_config(reply_embed=True, question_embed=True, turn_markers=markers, vocab_size=tokenizer.vocab_size,
-                      max_enc_text_len=128, reply_words=True, context_close=close)
+    cfg = tiny_config(reply_embed=True, turn_markers=markers, vocab_size=tokenizer.vocab_size, max_enc_text_len=128)
     model = build_model(cfg)
     params = jax.jit(lambda r: init_variables(model, r))(jax.random.key(0))["params"]
-    for name in ("reply_proj", "question_proj"):
-        kernel = params["encoder"][name]["kernel"]
-        assert kernel.shape == (32, 32) and not kernel.any()
+    kernel = params["encoder"]["reply_proj"]["kernel"]
+    assert kernel.shape == (32, 32) and not kernel.any()
     images = jnp.zeros((1, IMG, IMG, 3))
 
     def encode(p, t):  # -> (encoder output, what reply_proj added) at the first question's tokens
@@ -604,12 +494,9 @@ def test_reply_embedding_gives_each_question_its_answer(tokenizer, capsys):
     config = ml_collections.ConfigDict({"model": tiny_config(reply_embed=True), "tokenizer": {"path": "tok.model"}})
     resolve_turn_markers(config, tokenizer)
     assert [list(m) for m in config.model.turn_markers] == [list(m) for m in markers]
-    assert not config.model.get("context_close", ())
-    config.model.reply_words = True
-    resolve_turn_markers(config, tokenizer)
-    assert list(config.model.context_close) == list(close)
-    config.model.context_close = (5,)
-    with pytest.raises(ValueError, match=r"model.context_close \[5\] is not this tokenizer's closing quote"):
+    resolve_turn_markers(config, tokenizer)  # the same tokenizer's: kept
+    config.model.turn_markers = ((7, 8), (9, 8))
+    with pytest.raises(ValueError, match=r"model.turn_markers \[\[7, 8\], \[9, 8\]\] are not this tokenizer's"):
         resolve_turn_markers(config, tokenizer)
     summary.main(["--config", "configs/tabletop_tiny.py", "--no_flops"])  # the default has it; no tokenizer read
     assert "parameters:" in capsys.readouterr().out
@@ -622,6 +509,7 @@ def test_saved_config_with_removed_switches_loads_the_same_model(tmp_path, caplo
     cannot be rebuilt and is an error naming it."""
     import json
     import logging
+    import re
 
     import ml_collections
 
@@ -637,7 +525,8 @@ def test_saved_config_with_removed_switches_loads_the_same_model(tmp_path, caplo
     old = ml_collections.ConfigDict(json.loads(config.to_json_best_effort()))  # as an older version saved it
     with old.ignore_type():
         old.data.hflip, old.data.negation_guesser_weight, old.data.near_words = 0.5, 1.0, "labels"
-        old.train.task_loss_weights, old.optim.muon_weight_decay = {}, 0.05
+        old.train.task_loss_weights, old.train.ema_decay, old.optim.muon_weight_decay = {}, 0.0, 0.05
+        old.model.update(config_lib.REMOVED_MODEL_FIELDS)  # every removed model switch, off
     ckpt = ckpt_lib.Checkpointer(str(tmp_path), keep=1)
     ckpt.save(1, {"params": params}, {}, old)
     ckpt.wait()
@@ -645,6 +534,7 @@ def test_saved_config_with_removed_switches_loads_the_same_model(tmp_path, caplo
         saved = ckpt.saved_config(1)
     ckpt.close()
     assert "hflip" not in saved["data"] and "muon_weight_decay" not in saved["optim"]
+    assert not set(config_lib.REMOVED_MODEL_FIELDS) & set(saved["model"])
     assert caplog.text.count("dropping removed config fields") == 1
     assert "data.hflip=0.5" in caplog.text and "optim.muon_weight_decay=0.05" in caplog.text
     loaded, variables, step = ckpt_lib.load_for_inference(str(tmp_path))
@@ -652,11 +542,8 @@ def test_saved_config_with_removed_switches_loads_the_same_model(tmp_path, caplo
     rebuilt = jax.eval_shape(lambda: init_variables(build_model(loaded.model), jax.random.key(0))["params"])
     assert jax.tree.structure(rebuilt) == jax.tree.structure(variables["params"])
     assert jax.tree.map(lambda a: a.shape, rebuilt) == jax.tree.map(lambda a: a.shape, variables["params"])
-    # a removed model switch: dropped at its off value, refused when it was on
-    config_lib.REMOVED_MODEL_FIELDS["gone_switch"] = 0
-    try:
-        assert "gone_switch" not in config_lib.drop_removed({"model": {"gone_switch": 0}}, "ckpt")["model"]
-        with pytest.raises(config_lib.ConfigError, match=r"ckpt: its config has model.gone_switch=3"):
-            config_lib.drop_removed({"model": {"gone_switch": 3}}, "ckpt")
-    finally:
-        del config_lib.REMOVED_MODEL_FIELDS["gone_switch"]
+    # a removed model switch that was on is refused by name; the JSON form of an empty tuple is off
+    assert "context_close" not in config_lib.drop_removed({"model": {"context_close": []}}, "ckpt")["model"]
+    for key, on in (("turn_embed", 16), ("attribute_heads", "image"), ("context_close", [3])):
+        with pytest.raises(config_lib.ConfigError, match=re.escape(f"ckpt: its config has model.{key}={on!r}, a")):
+            config_lib.drop_removed({"model": {key: on}}, "ckpt")

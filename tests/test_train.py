@@ -196,13 +196,13 @@ def test_schedule_is_optaxs_and_takes_traced_numbers():
 
 def test_one_compiled_step_for_every_rate_and_length(tmp_path):
     """With optim.hparams as arguments the lowered step is the same program for another rate, Muon rate,
-    warmup or length (the trainer's compiles are shared by a sweep's arms: the second config's step loads
-    from the persistent cache), and gives the losses of the step with those numbers as constants."""
+    weight decay, warmup or length (the trainer's compiles are shared by a sweep's arms: the second config's
+    step loads from the persistent cache), and gives the losses of the step with those numbers as constants."""
     texts, results = [], []
     with persistent_compile_cache(str(tmp_path / "cache")):
-        for lr, muon_lr, warmup, total in ((1e-2, 0.02, 0.0, 10), (3e-3, 0.05, 0.2, 40)):
+        for lr, muon_lr, wd, warmup, total in ((1e-2, 0.02, 0.01, 0.0, 10), (3e-3, 0.05, 0.3, 0.2, 40)):
             config = tiny_config(data=1, fsdp=1)
-            config.optim.update(name="muon", lr=lr, muon_lr=muon_lr, warmup_frac=warmup)
+            config.optim.update(name="muon", lr=lr, muon_lr=muon_lr, weight_decay=wd, warmup_frac=warmup)
             model = build_model(config.model)
             tx, schedule = optim.make_optimizer(config.optim, total)
             state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))  # noqa: B023
@@ -487,45 +487,3 @@ def test_region_heads_train_and_leave_inference_unchanged():
     np.testing.assert_allclose(np.asarray(w2), np.asarray(words)[:, [3, 0]], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(b2), np.asarray(bins)[:, [3, 0]], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(t2), np.asarray(target), rtol=1e-5, atol=1e-5)
-
-
-def test_ema_averages_the_params_and_weight_decays_are_step_inputs():
-    """train.ema_decay keeps min(decay, (1+t)/(10+t)) * ema + (1 - that) * params after every update t; the
-    decays (EMA and the weight decay) are step inputs: two arms lower to one program, and each gives the
-    weights of the step with its decays as constants. A decay outside [0, 1) is refused by name."""
-    texts, params = [], []
-    for wd, ema in ((0.01, 0.9), (0.3, 0.5)):
-        config = tiny_config(data=1, fsdp=1)
-        config.optim.update(name="muon", weight_decay=wd)
-        config.train.ema_decay = ema
-        model = build_model(config.model)
-        tx, schedule = optim.make_optimizer(config.optim, 10)
-        state = jax.jit(lambda r: train.init_state(model, tx, config, r))(jax.random.key(0))  # noqa: B023
-        jax.tree.map(np.testing.assert_array_equal, state.ema_params, state.params)  # starts at the init
-        step = jax.jit(train.make_train_step(model, tx, schedule, config))
-        hp = optim.hparams(config.optim, 10) | losses.loss_hparams(config) | {"ema_decay": np.float32(ema)}
-        batches = list(synthetic_batches(3))
-        texts.append(step.lower(state, batches[0], hp).as_text())
-        traced = const = state
-        expect = jax.device_get(state.ema_params)
-        for t, batch in enumerate(batches):
-            traced, const = step(traced, batch, hp)[0], step(const, batch)[0]
-            d = min(ema, (1 + t) / (10 + t))
-            expect = jax.tree.map(lambda e, p, d=d: d * e + (1 - d) * p, expect, jax.device_get(traced.params))
-        jax.tree.map(functools.partial(np.testing.assert_allclose, rtol=1e-5, atol=1e-7),
-                     jax.device_get(traced.params), jax.device_get(const.params))
-        jax.tree.map(functools.partial(np.testing.assert_allclose, rtol=1e-5, atol=1e-7),
-                     jax.device_get(traced.ema_params), expect)
-        assert not np.allclose(np.asarray(traced.ema_params["token_embed"]["embedding"]),
-                               np.asarray(traced.params["token_embed"]["embedding"]))
-        params.append(jax.device_get(traced.params))
-    assert texts[0] == texts[1]
-    assert not np.allclose(params[0]["token_embed"]["embedding"], params[1]["token_embed"]["embedding"])
-    off = tiny_config(data=1, fsdp=1)
-    model = build_model(off.model)
-    tx, _ = optim.make_optimizer(off.optim, 10)
-    assert train.init_state(model, tx, off, jax.random.key(0)).ema_params == {}  # off: no second copy
-    for bad in (1.0, -0.1):
-        off.train.ema_decay = bad
-        with pytest.raises(ValueError, match=rf"train.ema_decay must be in \[0, 1\) \(0 = off\), got {bad}"):
-            train.ema_decay(off)

@@ -42,9 +42,8 @@ def full_and_resumed(cfg, tmp_path_factory):
 def runs(tiny_world, tmp_path_factory):
     """The module's one pair of runs, in configs/tabletop_tiny.py's shape: length-bucketed batches (windows
     of 3 batches, so the step-4 checkpoint is one batch into the second window) and the region heads
-    (their targets through the pipeline), with a moving average of the parameters (train.ema_decay). The
-    other tests reuse its workdirs and compiled programs."""
-    cfg = tiny_train_config(tiny_world, total_steps=8, log_every=1, ckpt_every=4, eval_every=0, ema_decay=0.9)
+    (their targets through the pipeline). The other tests reuse its workdirs and compiled programs."""
+    cfg = tiny_train_config(tiny_world, total_steps=8, log_every=1, ckpt_every=4, eval_every=0)
     cfg.data.update(length_buckets=(32, 48), dec_length_buckets=(8,), bucket_window=3)
     cfg.model.region_heads = True
     return full_and_resumed(cfg, tmp_path_factory)
@@ -60,26 +59,61 @@ def assert_resumed_exactly(runs):
 
 def test_resume_matches_uninterrupted(runs):
     assert_resumed_exactly(runs)
-    _, full, part, _ = runs  # the moving average too was saved and restored
-    for weights in ("ema", "raw"):
-        a, b = (ckpt_lib.load_for_inference(w, weights=weights)[1]["params"] for w in (full, part))
-        jax.tree.map(functools.partial(np.testing.assert_allclose, rtol=1e-5, atol=1e-6), a, b)
+    _, full, part, _ = runs  # and the same parameters
+    a, b = (ckpt_lib.load_for_inference(w)[1]["params"] for w in (full, part))
+    jax.tree.map(functools.partial(np.testing.assert_allclose, rtol=1e-5, atol=1e-6), a, b)
 
 
-def test_checkpoints_serve_the_moving_average_unless_told_otherwise(runs, tiny_checkpoint):
-    _, full, _, _ = runs
-    (_, auto, _), (_, ema, _), (_, raw, _) = (ckpt_lib.load_for_inference(full, weights=w)
-                                              for w in ("auto", "ema", "raw"))
-    jax.tree.map(np.testing.assert_array_equal, auto, ema)
-    assert not np.allclose(ema["params"]["token_embed"]["embedding"], raw["params"]["token_embed"]["embedding"])
-    # a checkpoint without one (train.ema_decay=0): auto and raw serve its parameters, ema is refused
-    _, plain, _ = ckpt_lib.load_for_inference(tiny_checkpoint)
-    jax.tree.map(np.testing.assert_array_equal, plain, ckpt_lib.load_for_inference(tiny_checkpoint, weights="raw")[1])
-    with pytest.raises(ValueError, match=r"holds no moving average of its parameters \(trained with "
-                                         r"train.ema_decay=0\): load it with weights='raw' or 'auto'"):
-        ckpt_lib.load_for_inference(tiny_checkpoint, weights="ema")
-    with pytest.raises(ValueError, match=r"weights must be one of \('auto', 'ema', 'raw'\), got 'best'"):
-        ckpt_lib.load_for_inference(full, weights="best")
+def old_layout_copy(src: str, dst: str, ema_decay: float) -> None:
+    """A copy of workdir `src`'s last checkpoint as a version with train.ema_decay wrote it: the config
+    with the field, the state with an `ema_params` entry ({} when off; else the parameters halved, an
+    average unlike them)."""
+    import ml_collections
+    import orbax.checkpoint as ocp
+
+    root, step = ckpt_lib.resolve(src)
+    mngr = ocp.CheckpointManager(root, options=ocp.CheckpointManagerOptions(read_only=True),
+                                 item_names=ckpt_lib.ITEMS)
+    got = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(), data=ocp.args.JsonRestore(),
+                                                     config=ocp.args.JsonRestore()))
+    mngr.close()
+    state = dict(got.state, ema_params=jax.tree.map(lambda x: x / 2, got.state["params"]) if ema_decay else {})
+    config = ml_collections.ConfigDict(dict(got.config))
+    config.train.ema_decay = ema_decay
+    ckpt = ckpt_lib.Checkpointer(dst, keep=1)
+    ckpt.save(step, state, dict(got.data), config)
+    ckpt.close()
+
+
+def test_checkpoints_of_the_removed_moving_average_load_and_resume_or_refuse(runs, tmp_path, caplog):
+    """Checkpoints written while train.ema_decay existed. With it off (an empty ema_params entry in the
+    state) one loads for inference and resumes; with it on one serves its trained parameters, not the
+    average (with a warning), and a resume is refused naming the field, with nothing written."""
+    import logging
+
+    cfg, full, _, _ = runs
+    _, want, _ = ckpt_lib.load_for_inference(full)
+    plain, averaged = str(tmp_path / "plain"), str(tmp_path / "averaged")
+    old_layout_copy(full, plain, 0.0)
+    old_layout_copy(full, averaged, 0.9)
+    with caplog.at_level(logging.WARNING):
+        for work in (plain, averaged):
+            config, got, step = ckpt_lib.load_for_inference(work)
+            assert step == 8 and "ema_decay" not in config.train
+            jax.tree.map(np.testing.assert_array_equal, got, want)
+    assert caplog.text.count("the moving average of them it also holds (train.ema_decay) is not used") == 1
+    with pytest.raises(ValueError, match=r"weights must be one of \('auto', 'raw'\), got 'ema' \(the moving average"):
+        ckpt_lib.load_for_inference(plain, weights="ema")
+
+    longer = cfg.copy_and_resolve_references()
+    longer.train.total_steps = 9
+    train.train(longer, plain)  # resumes at step 8
+    assert sorted(losses(plain)) == [9] and ckpt_lib.resolve(plain)[1] == 9
+    before = sorted(os.listdir(os.path.join(averaged, "checkpoints")))
+    with pytest.raises(ValueError, match=r"trained with train.ema_decay=0.9, a moving average of the parameters "
+                                         r"that this version removed: its train state does not resume here"):
+        train.train(longer, averaged)
+    assert sorted(os.listdir(os.path.join(averaged, "checkpoints"))) == before
 
 
 def test_resume_with_another_model_config_is_refused(runs):
@@ -102,18 +136,6 @@ def test_resume_with_another_optimiser_is_refused(runs):
     before = sorted(os.listdir(os.path.join(part, "checkpoints")))
     with pytest.raises(ValueError, match=r"trained with optim.name='muon', whose state does not fit "
                                          r"optim.name='adamw'; resume it with --config.optim.name=muon"):
-        train.train(other, part)
-    assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == before
-
-
-def test_resume_without_the_moving_average_is_refused(runs):
-    cfg, _, part, _ = runs
-    other = cfg.copy_and_resolve_references()
-    other.train.ema_decay = 0.0
-    before = sorted(os.listdir(os.path.join(part, "checkpoints")))
-    with pytest.raises(ValueError, match=r"trained with train.ema_decay=0.9, whose state holds a moving average of the "
-                                         r"parameters, and train.ema_decay=0.0 has no place for one; resume it "
-                                         r"with --config.train.ema_decay=0.9"):
         train.train(other, part)
     assert sorted(os.listdir(os.path.join(part, "checkpoints"))) == before
 

@@ -87,8 +87,11 @@ def check_config(workdir: str, config: ml_collections.ConfigDict) -> None:
         with open(path, encoding="utf-8") as f:
             old = json.load(f)
         a, b = _flatten(old), _flatten(now)
-        # a switch removed from the code since the run began (config_lib.REMOVED_FIELDS) is no difference
+        # a switch removed from the code since the run began (config_lib.REMOVED_FIELDS, and
+        # REMOVED_MODEL_FIELDS where the run had it off: a model switch that was on gives other weights)
         removed = {f"train.{sec}.{key}" for sec, fields in config_lib.REMOVED_FIELDS.items() for key in fields}
+        removed |= {f"train.model.{key}" for key, off in config_lib.REMOVED_MODEL_FIELDS.items()
+                    if config_lib.is_off(a.get(f"train.model.{key}"), off)}
         diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUMABLE_KEYS
                       and not (k in removed and k not in b))
         if diff:

@@ -5,8 +5,7 @@ Parameter tree (`variables['params']`):
   token_embed/embedding [V, D]    shared by encoder input, decoder input and output projection
   encoder/image_proj, image_row_pos [G, D], image_col_pos [G, D], text_pos [Le, D],
           type_embed [2, D], image_ln, text_ln      (embeddings)
-          with config.turn_embed also utterance_pos [turn_embed + 1, D], speaker_embed [S + 1, D]
-          with config.reply_embed also reply_proj/kernel [D, D] (zero at init), question_embed question_proj
+          with config.reply_embed also reply_proj/kernel [D, D] (zero at init)
   encoder/layer_{i}/...  or  encoder/layers/... with a leading [L] axis when config.scan
       with config.rel_pos_bias also text_rel_pos [511, H], image_rel_pos [(2G-1)^2, H]
   encoder/final_ln
@@ -45,19 +44,18 @@ from sinvig_jax.models.layers import (
 )
 from sinvig_jax.models.resnet import ResNet, resnet_stride
 
-ATTRIBUTE_HEADS = ("final", "image")  # where the prompt-independent region heads read (config.attribute_heads)
 pos_init = nn.initializers.normal(stddev=0.02)
 
 
 def _layer_stack(layer_cls: type[nn.Module], config: Any, num_layers: int, rate_index: int,
-                 num_args: int, prefix: str = "layer", **layer_kw: Any) -> Callable[..., jnp.ndarray]:
+                 num_args: int, **layer_kw: Any) -> Callable[..., jnp.ndarray]:
     """Returns run(x, *args) applying `num_layers` layers as layer(x, *args') where args' is args
     with the layer's drop-path rate inserted at `rate_index` (all other args are shared).
 
     config.remat wraps each layer in nn.remat (nothing saved: activations recomputed in backward);
-    config.scan runs one nn.scan over the layers named `{prefix}s`, so params get a leading layer
+    config.scan runs one nn.scan over the layers named `layers`, so params get a leading layer
     axis and the cache a layer axis at position 1 (the batch stays first for beam search);
-    otherwise the layers are `{prefix}_{i}`.
+    otherwise the layers are `layer_{i}`.
     """
     cls = layer_cls
     if config.remat:
@@ -69,13 +67,13 @@ def _layer_stack(layer_cls: type[nn.Module], config: Any, num_layers: int, rate_
         in_axes = tuple(0 if i == rate_index else nn.broadcast for i in range(num_args))
         stack = nn.scan(cls, variable_axes={"params": 0, "cache": 1},
                         split_rngs={"params": True, "dropout": True}, in_axes=in_axes,
-                        length=num_layers)(config, name=f"{prefix}s", **layer_kw)
+                        length=num_layers)(config, name="layers", **layer_kw)
 
         def run_scanned(x: jnp.ndarray, *args: Any) -> jnp.ndarray:
             return stack(x, *insert(args, jnp.asarray(rates, jnp.float32)))[0]
 
         return run_scanned
-    layers = [cls(config, name=f"{prefix}_{i}", **layer_kw) for i in range(num_layers)]
+    layers = [cls(config, name=f"layer_{i}", **layer_kw) for i in range(num_layers)]
 
     def run_loop(x: jnp.ndarray, *args: Any) -> jnp.ndarray:
         for layer, rate in zip(layers, rates, strict=True):
@@ -92,11 +90,8 @@ class Encoder(nn.Module):
     shared_embed: nn.Module
 
     @nn.compact
-    def __call__(self, feats: jnp.ndarray, tokens: jnp.ndarray, *, train: bool = False,
-                 with_image_stage: bool = False) -> tuple[jnp.ndarray, ...]:
-        """-> (enc_out, mask), and with `with_image_stage` the image stage's tokens [B, h*w, D] as well:
-        the image tokens after the `image_layers` image-only layers, before the text joins them,
-        layer-normed (what config.attribute_heads='image' reads)."""
+    def __call__(self, feats: jnp.ndarray, tokens: jnp.ndarray, *, train: bool = False
+                 ) -> tuple[jnp.ndarray, jnp.ndarray]:
         c = self.config
         dtype, param_dtype = jnp.dtype(c.dtype), jnp.dtype(c.param_dtype)
         d = c.d_model
@@ -120,25 +115,12 @@ class Encoder(nn.Module):
             feats.astype(dtype))
         img = img + (row[:h, None, :] + col[None, :w, :] + type_embed[1]).astype(dtype)
         img = layer_norm("image_ln", dtype, param_dtype)(img.reshape(b, h * w, d))
-        if c.get("image_layers", 0):  # the image tokens among themselves first: a visual context stage
-            img_rel = encoder_rel_index(h, w, grid, 0) if c.get("rel_pos_bias", False) else None
-            run_img = _layer_stack(EncoderLayer, c, c.image_layers, 1, 3, prefix="image_layer",
-                                   deterministic=not train, image_grid=grid)
-            img = run_img(img, jnp.ones((b, 1, 1, h * w), bool), img_rel)
-        stage = layer_norm("image_stage_ln", dtype, param_dtype)(img) if with_image_stage else None
         embeds = self.shared_embed(tokens)
         txt = embeds + (text_pos[: tokens.shape[1]] + type_embed[0]).astype(dtype)
-        if c.get("turn_embed", 0):
-            recency, speaker = utterance_ids(tokens, c.turn_markers, c.turn_embed)
-            utt = param("utterance_pos", (c.turn_embed + 1, d))  # row 0: outside every utterance
-            spk = param("speaker_embed", (len(c.turn_markers) + 1, d))
-            txt = txt + (utt[recency] + spk[speaker]).astype(dtype)
-        for key, offset in (("reply_embed", 1), ("question_embed", -1)):
-            if c.get(key, False):  # each utterance's tokens also carry what the next (previous) one says
-                close = c.get("context_close", ()) if c.get("reply_words", False) else None
-                near = reply_means(embeds, tokens, c.turn_markers, offset, f"model.{key}", close)
-                txt = txt + nn.Dense(d, use_bias=False, dtype=dtype, param_dtype=param_dtype,
-                                     kernel_init=nn.initializers.zeros, name=key.replace("_embed", "_proj"))(near)
+        if c.get("reply_embed", False):  # each utterance's tokens also carry what the next one says
+            near = reply_means(embeds, tokens, c.turn_markers)
+            txt = txt + nn.Dense(d, use_bias=False, dtype=dtype, param_dtype=param_dtype,
+                                 kernel_init=nn.initializers.zeros, name="reply_proj")(near)
         txt = layer_norm("text_ln", dtype, param_dtype)(txt)
 
         x = jnp.concatenate([img, txt], axis=1)
@@ -150,18 +132,16 @@ class Encoder(nn.Module):
                            image_grid=grid)
         x = run(x, mask[:, None, None, :], rel_index)
         out = layer_norm("final_ln", dtype, param_dtype)(x)
-        return (out, mask, stage) if with_image_stage else (out, mask)
+        return out, mask
 
 
 def needs_turn_markers(model_config: Any) -> bool:
-    """Whether this model finds the utterances in its prompt (model.turn_embed, reply_embed, question_embed), so
-    that model.turn_markers must hold the tokenizer's speaker markers."""
-    return bool(model_config.get("turn_embed", 0) or model_config.get("reply_embed", False)
-                or model_config.get("question_embed", False))
+    """Whether this model finds the utterances in its prompt (model.reply_embed), so that
+    model.turn_markers must hold the tokenizer's speaker markers."""
+    return bool(model_config.get("reply_embed", False))
 
 
 SHAPE_ONLY_MARKERS = ((1,), (2,))  # for parameter counts and FLOPs without a tokenizer: the ids change neither
-SHAPE_ONLY_CLOSE = (3,)
 
 
 def fill_shape_only_markers(model_config: Any) -> None:
@@ -169,8 +149,6 @@ def fill_shape_only_markers(model_config: Any) -> None:
     read (parameter counts, FLOPs, steps on random tokens): its shapes and costs do not depend on them."""
     if needs_turn_markers(model_config) and not model_config.get("turn_markers", ()):
         model_config.turn_markers = SHAPE_ONLY_MARKERS
-    if model_config.get("reply_words", False) and not model_config.get("context_close", ()):
-        model_config.context_close = SHAPE_ONLY_CLOSE
 
 
 def _starts(tokens: jnp.ndarray, ids: Any) -> jnp.ndarray:
@@ -184,82 +162,41 @@ def _starts(tokens: jnp.ndarray, ids: Any) -> jnp.ndarray:
     return hit
 
 
-def _covers(tokens: jnp.ndarray, ids: Any) -> jnp.ndarray:
-    """bool [B, L]: the tokens inside any occurrence of the id sequence `ids`."""
-    hit = _starts(tokens, ids)
-    out = hit
-    for j in range(1, min(len(ids), tokens.shape[1])):
-        out |= jnp.pad(hit[:, :-j], ((0, 0), (j, 0)), constant_values=False)
-    return out
-
-
-def utterance_index(tokens: jnp.ndarray, markers: Any, what: str = "model.turn_embed"
-                    ) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Per encoder token, int32 [B, L] each: (index, speaker) of the utterance it belongs to.
+def utterance_index(tokens: jnp.ndarray, markers: Any) -> jnp.ndarray:
+    """Per encoder token, int32 [B, L]: the index of the utterance it belongs to.
 
     An utterance starts at a speaker marker, `markers[s]` being the token ids of speaker s's (the
-    prompt's "human:" and "agent:", `prompts.speaker_markers`). index is 1 for the oldest utterance,
-    2 for the next, ...; speaker is s + 1. Tokens before the first marker (the instruction header)
-    get 0 for both; the closing tokens after the newest utterance (its quote, an Oracle's region)
-    count as part of it. Computed from the ids alone, so every caller of `encode` gets them without
-    another input. A marker's words written inside an utterance's text would start a new one; the
+    prompt's "human:" and "agent:", `prompts.speaker_markers`). The index is 1 for the oldest
+    utterance, 2 for the next, ...; tokens before the first marker (the instruction header) get 0;
+    the closing tokens after the newest utterance (its quote, an Oracle's region) count as part of
+    it. Computed from the ids alone, so every caller of `encode` gets it without another input. A
+    marker's words written inside an utterance's text would start a new one; the
     prompts this model reads never hold one.
     """
     if not markers:
-        raise ValueError(f"{what} needs model.turn_markers, the token ids of the speaker markers "
+        raise ValueError("model.reply_embed needs model.turn_markers, the token ids of the speaker markers "
                          "(train fills them from the tokenizer: prompts.speaker_markers)")
-    b, n = tokens.shape
-    speaker_at = jnp.zeros((b, n), jnp.int32)  # s + 1 where speaker s's marker starts, else 0
-    for s, ids in enumerate(markers):
-        speaker_at = jnp.where(_starts(tokens, ids), s + 1, speaker_at)
-    start = speaker_at > 0
-    index = jnp.cumsum(start, axis=1).astype(jnp.int32)  # utterances begun so far
-    last = jax.lax.cummax(jnp.where(start, jnp.arange(n)[None], -1), axis=1)
-    speaker = jnp.where(last >= 0, jnp.take_along_axis(speaker_at, jnp.maximum(last, 0), axis=1), 0)
-    return index, speaker
+    start = jnp.zeros(tokens.shape, bool)  # where a speaker marker starts
+    for ids in markers:
+        start |= _starts(tokens, ids)
+    return jnp.cumsum(start, axis=1).astype(jnp.int32)  # utterances begun so far
 
 
-def utterance_ids(tokens: jnp.ndarray, markers: Any, max_recency: int) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Per encoder token, int32 [B, L] each: (recency, speaker) of the utterance it belongs to
-    (`utterance_index`): recency is 1 for the newest utterance, 2 for the one before, ..., capped at
-    `max_recency`, and 0 for the header."""
-    index, speaker = utterance_index(tokens, markers)
-    recency = jnp.where(index > 0, jnp.minimum(index[:, -1:] - index + 1, max_recency), 0)
-    return recency.astype(jnp.int32), speaker
-
-
-def reply_means(embeds: jnp.ndarray, tokens: jnp.ndarray, markers: Any, offset: int = 1,
-                what: str = "model.reply_embed", close: Any = None) -> jnp.ndarray:
-    """[B, L, D]: at every token of utterance u, the mean embedding of utterance u + offset's tokens:
-    with offset 1 its reply (a question's answer, an answer's next question), with -1 what it replies
-    to; zero where there is none, for the header and for padding. What `model.reply_embed` (and
-    `model.question_embed`) project and add, so that a question's own tokens say whether it was
-    answered yes or no (`utterance_index` finds the utterances).
-
-    With `close`, the token ids that close the dialogue context (`prompts.context_close`, what
-    `model.reply_words` reads), the means are over an utterance's words alone: without its speaker
-    marker, and for the newest utterance without the closing quote and what follows it (an Oracle's
-    region, EOS). Otherwise the marker, two of the three tokens of a bare "no", makes up most of the
-    mean, and the newest answer's mean holds two more tokens than the same answer earlier on."""
-    index, _ = utterance_index(tokens, markers, what)
+def reply_means(embeds: jnp.ndarray, tokens: jnp.ndarray, markers: Any) -> jnp.ndarray:
+    """[B, L, D]: at every token of utterance u, the mean embedding of utterance u + 1's tokens (its
+    reply: a question's answer, an answer's next question); zero where there is none, for the header
+    and for padding. What `model.reply_embed` projects and adds, so that a question's own tokens say
+    whether it was answered yes or no (`utterance_index` finds the utterances)."""
+    index = utterance_index(tokens, markers)
     n = tokens.shape[1]
     words = tokens != PAD_ID
-    if close is not None:
-        if not close:
-            raise ValueError(f"{what} with model.reply_words needs model.context_close, the token ids that "
-                             "close the dialogue context (train fills them: prompts.context_close)")
-        for ids in markers:
-            words &= ~_covers(tokens, ids)
-        last = jnp.where(_starts(tokens, close), jnp.arange(n)[None], -1).max(axis=1, keepdims=True)
-        words &= (last < 0) | (jnp.arange(n)[None] < last)  # nothing from the last closing quote on (EOS too)
     member = (index[..., None] == jnp.arange(1, n + 1)) & words[..., None]  # [B, L, U]
     count = member.sum(axis=1)  # [B, U] tokens per utterance
     sums = jnp.einsum("blu,bld->bud", member.astype(embeds.dtype), embeds)
     means = sums / jnp.maximum(count, 1)[..., None].astype(embeds.dtype)  # [B, U, D], utterance u at u - 1
-    other = index + offset  # the neighbour's index, at position other - 1
+    other = index + 1  # the reply's index, at position other - 1
     at = jnp.clip(other - 1, 0, n - 1)
-    has = ((index > 0) & (other >= 1) & (other <= n) & (jnp.take_along_axis(count, at, axis=1) > 0)
-           & (tokens != PAD_ID))
+    has = (index > 0) & (other <= n) & (jnp.take_along_axis(count, at, axis=1) > 0) & (tokens != PAD_ID)
     reply = jnp.take_along_axis(means, at[..., None], axis=1)
     return jnp.where(has[..., None], reply, 0).astype(embeds.dtype)
 
@@ -425,15 +362,13 @@ class EncoderDecoder(nn.Module):
 
     def __call__(self, images: jnp.ndarray, enc_tokens: jnp.ndarray, dec_inputs: jnp.ndarray,
                  *, train: bool = False) -> jnp.ndarray:
+        enc_out, enc_mask = self.encode(images, enc_tokens, train=train)
         if self.config.get("region_heads", False) and self.is_initializing():  # create the heads' params
-            enc_out, enc_mask, attr = self._encode_for_heads(images, enc_tokens, train=train)
-            self._region_outputs(enc_out, attr, images.shape[1], None)
-        else:
-            enc_out, enc_mask = self.encode(images, enc_tokens, train=train)
+            self._region_outputs(enc_out, images.shape[1], None)
         return self.decode(dec_inputs, enc_out, enc_mask, train=train)
 
-    def region_logits(self, enc_out: jnp.ndarray, image_size: int, cells: jnp.ndarray | None = None,
-                      attr_tokens: jnp.ndarray | None = None) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    def region_logits(self, enc_out: jnp.ndarray, image_size: int, cells: jnp.ndarray | None = None
+                      ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
         """Dense grounding heads on the encoder's image tokens (config.region_heads; training only).
 
         -> (word_logits float32 [B, N, V] over the tied vocabulary: the words of the object
@@ -448,15 +383,9 @@ class EncoderDecoder(nn.Module):
         cells int32 [B, K] (optional): word and bin logits for those cells only ([B, K, V] and
         [B, K, 4, NUM_BINS]; the pointer stays over all N): the cells that hold objects
         (losses.select_region_cells), a few of the N, where those two heads cost most of their FLOPs.
-
-        attr_tokens [B, N, D] (optional): the tokens the word and box heads read instead of the
-        encoder's image tokens (config.attribute_heads='image': the image stage's, `_encode_for_heads`);
-        the pointer always reads the encoder's, since it depends on the prompt.
         """
         img = self._image_tokens(enc_out, image_size)
         target = self.region_target_proj(img)[..., 0].astype(jnp.float32)
-        if attr_tokens is not None:
-            img = attr_tokens
         if cells is not None:
             img = jnp.take_along_axis(img, cells[..., None], axis=1)
         b, n, d = img.shape
@@ -475,17 +404,16 @@ class EncoderDecoder(nn.Module):
         predictor need too."""
         return self.region_cand_proj(self._image_tokens(enc_out, image_size))[..., 0].astype(jnp.float32)
 
-    def relation_logits(self, enc_out: jnp.ndarray, image_size: int, cells: jnp.ndarray | None = None,
-                        attr_tokens: jnp.ndarray | None = None) -> tuple[jnp.ndarray, jnp.ndarray]:
+    def relation_logits(self, enc_out: jnp.ndarray, image_size: int, cells: jnp.ndarray | None = None
+                        ) -> tuple[jnp.ndarray, jnp.ndarray]:
         """Relation head (config.relation_head, with region_heads; training only), on the grid cells or on
         `cells` [B, K] as `region_logits`: (rank_logits float32 [B, K, 2, RELATION_RANKS], the rank of
         the cell's object among the objects of its label from the left and from the right; near_logits
         float32 [B, K, V] over the tied vocabulary, the labels of the objects it is the nearest of its
         label to). What the ordinal and proximity clues ("the second cup from the left", "the cup near
         the bowl") ask of a cell, as a property of the cell that the prompt's words can then select,
-        as the word head does for colours and categories (input_pipeline.relation_targets).
-        `attr_tokens` as in `region_logits`: the tokens read instead of the encoder's image tokens."""
-        img = self._image_tokens(enc_out, image_size) if attr_tokens is None else attr_tokens
+        as the word head does for colours and categories (input_pipeline.relation_targets)."""
+        img = self._image_tokens(enc_out, image_size)
         if cells is not None:
             img = jnp.take_along_axis(img, cells[..., None], axis=1)
         b, n, _ = img.shape
@@ -504,31 +432,17 @@ class EncoderDecoder(nn.Module):
         """`__call__` plus `region_logits` (on `region_cells` if given) from the same encoder pass:
         (logits, word_logits, bin_logits, target_logits), then candidate_logits with
         config.candidate_head, then relation_logits (on `region_cells`) with config.relation_head."""
-        enc_out, enc_mask, attr = self._encode_for_heads(images, enc_tokens, train=train)
+        enc_out, enc_mask = self.encode(images, enc_tokens, train=train)
         return (self.decode(dec_inputs, enc_out, enc_mask, train=train),
-                *self._region_outputs(enc_out, attr, images.shape[1], region_cells))
+                *self._region_outputs(enc_out, images.shape[1], region_cells))
 
-    def _encode_for_heads(self, images: jnp.ndarray, enc_tokens: jnp.ndarray, *, train: bool
-                          ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray | None]:
-        """`encode`, plus the tokens the prompt-independent heads (words, box, rank, near) read:
-        None for the encoder's own image tokens (config.attribute_heads='final'), or the image
-        stage's (attribute_heads='image': after model.image_layers, before the text joins). There
-        the heads ask the image side to know each object's colour, category, box and relations on
-        its own, and leave the joint layers to match the prompt against them."""
-        where = self.config.get("attribute_heads", "final")
-        if where not in ATTRIBUTE_HEADS:
-            raise ValueError(f"model.attribute_heads must be one of {ATTRIBUTE_HEADS}, got {where!r}")
-        if where == "final":
-            return (*self.encode(images, enc_tokens, train=train), None)
-        return self.encoder(self.resnet(images, train=train), enc_tokens, train=train, with_image_stage=True)
-
-    def _region_outputs(self, enc_out: jnp.ndarray, attr: jnp.ndarray | None, image_size: int,
-                        cells: jnp.ndarray | None) -> tuple[jnp.ndarray, ...]:
+    def _region_outputs(self, enc_out: jnp.ndarray, image_size: int, cells: jnp.ndarray | None
+                        ) -> tuple[jnp.ndarray, ...]:
         """The region heads' logits in `forward_with_regions`' order."""
         c = self.config
         cands = (self.candidate_logits(enc_out, image_size),) if c.get("candidate_head", False) else ()
-        rels = self.relation_logits(enc_out, image_size, cells, attr) if c.get("relation_head", False) else ()
-        return (*self.region_logits(enc_out, image_size, cells, attr), *cands, *rels)
+        rels = self.relation_logits(enc_out, image_size, cells) if c.get("relation_head", False) else ()
+        return (*self.region_logits(enc_out, image_size, cells), *cands, *rels)
 
 
 def build_model(model_config: ml_collections.ConfigDict) -> EncoderDecoder:
@@ -593,14 +507,13 @@ def make_tokens_to_logits(model: EncoderDecoder, params: Any
 
 def stack_layer_params(params: Any) -> Any:
     """Plain (config.scan=False) params -> scanned layout: layer_{i} subtrees stacked into
-    `layers` with a leading layer axis, and the encoder's image_layer_{i} into `image_layers`
-    (for checkpoint conversion and tests)."""
+    `layers` with a leading layer axis (for checkpoint conversion and tests)."""
     out = dict(params)
-    for part, prefix in (("encoder", "layer"), ("encoder", "image_layer"), ("decoder", "layer")):
+    for part in ("encoder", "decoder"):
         sub = dict(out[part])
-        names = sorted((k for k in sub if re.fullmatch(rf"{prefix}_\d+", k)), key=lambda k: int(k.rsplit("_", 1)[1]))
+        names = sorted((k for k in sub if re.fullmatch(r"layer_\d+", k)), key=lambda k: int(k.rsplit("_", 1)[1]))
         if names:
             layers = [sub.pop(k) for k in names]
-            sub[f"{prefix}s"] = jax.tree.map(lambda *xs: jnp.stack(xs), *layers)
+            sub["layers"] = jax.tree.map(lambda *xs: jnp.stack(xs), *layers)
         out[part] = sub
     return out

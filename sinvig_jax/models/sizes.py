@@ -68,24 +68,8 @@ def _base() -> ml_collections.ConfigDict:
     c.region_heads = False  # dense grounding heads on the image tokens, trained by train.region_loss_weight
     c.candidate_head = False  # with region_heads: per cell, still a candidate after the prompt's dialogue?
     c.relation_head = False  # with region_heads: per cell, its rank among its label's objects and what it is nearest to
-    # Self-attention layers over the image tokens alone, before the text joins them (0 = none, as OFA):
-    # a visual context stage in which cells can compare themselves with each other
-    c.image_layers = 0
-    # with region_heads: where the prompt-independent heads (words, box, rank, near) read the image
-    # tokens: 'final' (the encoder's output, with the pointer and candidate heads) or 'image' (the
-    # image stage's output, after image_layers, before the joint layers)
-    c.attribute_heads = "final"
-    # >0: each context token also gets an embedding of its utterance's recency (1 = the newest, capped
-    # at this) and of its speaker (human / agent), found from the speaker markers that open every
-    # utterance (prompts.speaker_markers): a segment embedding, so an answer can find its question
-    c.turn_embed = 0
     c.reply_embed = False  # each utterance's tokens also get a projection of the next one's mean embedding
-    c.question_embed = False  # ... and of the previous one's (an answer its question)
-    c.turn_markers = ()  # with turn_embed: the markers' token ids; train fills them from the tokenizer
-    # with reply_embed / question_embed: the means over an utterance's words alone, without its speaker
-    # marker and the context's closing quote (whose ids train fills into context_close)
-    c.reply_words = False
-    c.context_close = ()
+    c.turn_markers = ()  # with reply_embed: the speaker markers' token ids; train fills them from the tokenizer
     c.rel_pos_bias = False  # OFA's per-layer relative-position bias tables (models/layers.py)
     c.qk_norm = False  # RMSNorm on each head's queries and keys (models/layers.py)
     c.ffn_activation = "gelu"  # 'gelu' (tanh form) | 'relu2' (squared ReLU)
