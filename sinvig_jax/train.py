@@ -156,10 +156,12 @@ def make_train_step(model, tx: optax.GradientTransformation, schedule, config: m
         # counts the step, and the host stops the run before its next save or log (`check_finite`).
         ok = (jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(optax.tree.norm(new_params))
               & all_finite(new_opt) & all_finite(new_stats))
-        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)  # noqa: E731
-        new_state = TrainState(step=state.step + 1, params=keep(new_params, state.params),
-                               opt_state=keep(new_opt, state.opt_state),
-                               batch_stats=keep(new_stats, state.batch_stats),
+        # One conditional picks the whole new or old state. A `where` per leaf instead lets XLA copy the
+        # scalar chain that computes `ok` (and the schedule's rate) into every leaf's fusion: for the
+        # tabletop model 5x the HLO and 2.5x the compile time, at the same step time (BENCHMARKS.md).
+        params, opt, stats = jax.lax.cond(ok, lambda: (new_params, new_opt, new_stats),
+                                          lambda: (state.params, state.opt_state, state.batch_stats))
+        new_state = TrainState(step=state.step + 1, params=params, opt_state=opt, batch_stats=stats,
                                nonfinite=state.nonfinite + (~ok).astype(jnp.int32))
         loss_k, w_k = losses.task_sums(tok_loss, weights, batch["task_id"])
         corr_k, _ = losses.task_sums(correct, weights, batch["task_id"])
