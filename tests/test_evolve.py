@@ -32,6 +32,16 @@ def test_check_config_refuses_another_config_but_not_more_rounds(tmp_path):
     with open(tmp_path / "evolve_config.json", "w") as f:
         json.dump(stored, f)
     loop.check_config(str(tmp_path), c)
+    with open(tmp_path / "evolve_config.json") as f:  # ... and one begun before a field was added
+        stored = json.load(f)
+    del stored["train"]["data"]["tfds_data_dir"]
+    with open(tmp_path / "evolve_config.json", "w") as f:
+        json.dump(stored, f)
+    c.train.data.tfds_data_dir = "elsewhere"  # not the default: a difference
+    with pytest.raises(loop.EvolveError, match=r"train.data.tfds_data_dir: None there, 'elsewhere' now"):
+        loop.check_config(str(tmp_path), c, defaults=evolve_tabletop.get_config("smoke"))
+    c.train.data.tfds_data_dir = ""  # the default: no difference
+    loop.check_config(str(tmp_path), c, defaults=evolve_tabletop.get_config("smoke"))
     c.polish.max_games = 7
     c.train.optim.lr = 1.0
     with pytest.raises(loop.EvolveError, match=r"polish.max_games: 4 there, 7 now.*train.optim.lr"):

@@ -54,7 +54,7 @@ def main(argv=None) -> int:
         if args.report:
             data = report.write(args.workdir, config)
         else:
-            data = loop.evolve(config, args.workdir, hosts=hosts)
+            data = loop.evolve(config, args.workdir, hosts=hosts, defaults=config_lib.load_config(args.config))
         if hosts.main:
             with open(f"{args.workdir}/report.md", encoding="utf-8") as f:
                 print(f.read())

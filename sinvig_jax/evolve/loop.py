@@ -79,14 +79,25 @@ def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: d}
 
 
-def check_config(workdir: str, config: ml_collections.ConfigDict) -> None:
-    """Stores the loop's config in WORKDIR, or checks that the stored one is the same (names the keys)."""
+def check_config(workdir: str, config: ml_collections.ConfigDict,
+                 defaults: ml_collections.ConfigDict | None = None) -> None:
+    """Stores the loop's config in WORKDIR, or checks that the stored one is the same (names the keys).
+
+    `defaults`: the config file's own values (no command-line overrides). A field the stored config
+    lacks was added to the code since the run began; it is no difference where it holds that default."""
     path = os.path.join(workdir, CONFIG_FILE)
     now = json.loads(config.to_json_best_effort())
     if os.path.exists(path):
         with open(path, encoding="utf-8") as f:
             old = json.load(f)
         a, b = _flatten(old), _flatten(now)
+        if defaults is not None:
+            d = _flatten(json.loads(defaults.to_json_best_effort()))
+            added = sorted(k for k in set(b) - set(a) if k in d and d[k] == b[k])
+            if added:
+                log.warning("%s: fields added to the code since this run began, at their defaults: %s",
+                            path, ", ".join(added))
+                a.update({k: b[k] for k in added})
         # a switch removed from the code since the run began (config_lib.REMOVED_FIELDS, and
         # REMOVED_MODEL_FIELDS where the run had it off: a model switch that was on gives other weights)
         removed = {f"train.{sec}.{key}" for sec, fields in config_lib.REMOVED_FIELDS.items() for key in fields}
@@ -359,13 +370,15 @@ def _import_stages() -> None:
 
 
 def evolve(config: ml_collections.ConfigDict, workdir: str, *, hosts: Hosts = ONE_HOST,
-           on_round: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Runs (or resumes) R0 .. R<config.rounds>; returns the report's data."""
+           on_round: Callable[[int], None] | None = None,
+           defaults: ml_collections.ConfigDict | None = None) -> dict[str, Any]:
+    """Runs (or resumes) R0 .. R<config.rounds>; returns the report's data. `defaults`: the config
+    file's values without overrides (`check_config`: fields added since a resumed run began)."""
     from sinvig_jax.evolve import report
 
     _import_stages()
     if hosts.main:
-        check_config(workdir, config)
+        check_config(workdir, config, defaults)
     world = stage(workdir, "world", lambda: ensure_world(config, workdir), hosts=hosts)
     r0_dir = os.path.join(workdir, "r0")
     if config.r0_checkpoint:
