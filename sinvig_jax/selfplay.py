@@ -4,6 +4,9 @@
     python -m sinvig_jax.selfplay ... --oracle workdirs/r0_other      # a role from another checkpoint
     python -m sinvig_jax.selfplay ... --num_shards 4 --shard 2         # one of 4 hosts (records 2, 6, 10, ...)
     python -m sinvig_jax.selfplay --out data/selfplay_r1 --merge       # once every shard is done
+    python -m sinvig_jax.selfplay --checkpoint workdirs/r0 --out data/selfplay_r1 \\
+        --pool sa1b:data/raw/sa1b --pool openimages:BOXES.csv,CLASSES.csv:data/raw/openimages/train \\
+        --num_shards 64 --shard $HOST     # streamed from the downloaded files (data_pipelines/pools.py)
 
 The last round's model plays every role on each pool image (boxes only, no request or dialogue): a
 target is drawn among the image's boxes, the Oracle states a request for it, the stop predictor, the
@@ -15,11 +18,20 @@ the Guesser's box, the stop probabilities and the checkpoints of each role.
 
 Output (OUT):
     run.json                 the settings that define the data; a resume with other settings is refused
+    pool_counts.json         a streamed pool's images per unit (tar shard, directory, CSV)
     parts/<name>-sSSSofNNN-cCCCCC.arrayrecord   the kept games of one chunk of one shard
     parts/<name>-sSSSofNNN-cCCCCC.json          that chunk's counts (games, kept, turns, ...)
     <name>.arrayrecord       every shard's kept games (the merge; at the end of a run with one shard)
     summary.json             the counts over every chunk written so far
     logs/sSSS/metrics.jsonl, logs/sSSS/tensorboard/   per-chunk metrics of each shard
+
+The pool is a record file or, streamed without converting them first, SA-1B tar shards / directories
+and OpenImages box CSVs (`--pool SPEC`, repeatable; data_pipelines/pools.py). Every image has a stable
+index (the file order; SA-1B's sorted units and ids; the sorted CSV's ImageIDs), which the sharding and
+the resume below rely on; the next chunk's images are read while one plays, so memory holds two chunks.
+A streamed source's images are counted once per OUT (`pool_counts.json`); images it cannot read or that
+keep no box under the SA-1B filters (`--sa1b_*`, data_pipelines/sa1b.py) are counted by reason in
+each chunk's `pool_rejected_<reason>`.
 
 Each chunk is played, then published atomically (records, then counts); a restarted run skips the
 chunks whose records exist, so a crash loses at most the chunk in flight. A chunk's targets depend only
@@ -31,6 +43,9 @@ merged file is what a training round mixes in: `--config.data.mixture.<name>=1.0
 from __future__ import annotations
 
 import argparse
+import collections
+import concurrent.futures
+import itertools
 import json
 import logging
 import os
@@ -40,12 +55,15 @@ from typing import Any
 
 import numpy as np
 
+from data_pipelines import pools, sa1b
 from data_pipelines import records as rec_lib
+from data_pipelines._common import MISSING_IMAGE
 from sinvig_jax import chunked, cli
 
 log = logging.getLogger("sinvig_jax.selfplay")
 
 SUMMARY_FILE = "summary.json"
+POOL_COUNTS_FILE = "pool_counts.json"  # images per unit of a streamed pool, counted once per OUT
 ROLES = ("questioner", "guesser", "oracle", "stopper", "captioner")
 
 
@@ -181,31 +199,64 @@ def load_roles(args) -> tuple[dict[str, Any], dict[str, str]]:
 
 
 def run(args) -> dict[str, Any]:
-    from tqdm import tqdm
-
-    from sinvig_jax.fingerprint import file_fingerprint
-    from sinvig_jax.metric_writers import MetricWriter
-    from sinvig_jax.selfplay_engine import SelfPlayEngine
-
     if not 0 <= args.shard < args.num_shards:
         raise SelfPlayError(f"--shard {args.shard} is not in [0, --num_shards {args.num_shards})")
     if args.games_per_image < 1 or args.chunk < 1:
         raise SelfPlayError("--games_per_image and --chunk must be at least 1")
-    pool_path = args.pool or os.path.join(args.data or "", f"{args.split}.arrayrecord")
-    reader = rec_lib.RecordReader(pool_path)  # FileNotFoundError names the file
-    n_pool = len(reader) if args.max_records is None else min(len(reader), args.max_records)
+    pool = open_pool(args)
+    try:
+        return _run(args, pool)
+    finally:
+        pool.close()
+
+
+def open_pool(args) -> pools.Pool:
+    """The pool of `--pool` SPECs (data_pipelines/pools.py), or of --data/--split's record file. The images
+    a streamed source holds are counted once per OUT (OUT/pool_counts.json); a rerun with the same files
+    reads the counts back."""
+    specs = args.pool or [os.path.join(args.data or "", f"{args.split}.arrayrecord")]
+    counts_path = os.path.join(args.out, POOL_COUNTS_FILE)
+    counts: dict[str, int] = {}
+    if os.path.exists(counts_path):
+        try:
+            with open(counts_path, encoding="utf-8") as f:
+                counts = {str(k): int(v) for k, v in json.load(f).items()}
+        except (OSError, ValueError, AttributeError) as e:
+            raise SelfPlayError(f"{counts_path} does not read ({e}); delete it to count the pool again") from e
+    pool = pools.open_pool(specs, filters=sa1b.filters_from_args(args), include_crowd=args.include_crowd,
+                           verify_images=not args.no_verify_images, counts=counts)
+    if not isinstance(pool, pools.RecordFilePool):
+        t0 = time.perf_counter()
+        found = pool.unit_counts()
+        if found != counts:
+            os.makedirs(args.out, exist_ok=True)
+            chunked.write_json(counts_path, found)
+            log.info("pool %s: %d images in %d units, counted in %.1f s", pool.name, len(pool), len(found),
+                     time.perf_counter() - t0)
+    return pool
+
+
+def _run(args, pool: pools.Pool) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    from sinvig_jax.metric_writers import MetricWriter
+    from sinvig_jax.selfplay_engine import SelfPlayEngine
+
+    n_pool = len(pool) if args.max_records is None else min(len(pool), args.max_records)
     agents, roles = load_roles(args)
     engine = SelfPlayEngine(agents["questioner"], guesser=agents["guesser"], oracle=agents["oracle"],
                             stopper=agents["stopper"])
     name = args.name or f"selfplay_r{args.round}"
-    settings = {"name": name, "round": args.round, "pool_name": os.path.basename(pool_path), "seed": args.seed,
+    settings = {"name": name, "round": args.round, "pool_name": pool.name, "seed": args.seed,
                 "games_per_image": args.games_per_image, "min_iou": args.min_iou, "skip_invalid": args.skip_invalid}
     defining = {k: v for k, v in settings.items() if k != "skip_invalid"}  # skipping may change on a resume
-    run_info = {**defining, "pool_records": n_pool, "pool_sha256": file_fingerprint(pool_path),
+    run_info = {**defining, "pool_records": n_pool, "pool_sha256": pool.fingerprint(),
                 "chunk": args.chunk, "num_shards": args.num_shards, "roles": roles, "caption": not args.no_caption,
                 "max_turns": engine.max_turns, "stop_threshold": engine.stop_threshold,
                 "beam_size": agents["questioner"].beam_size,
                 "chunks_total": chunked.chunks_total(n_pool, args.num_shards, args.chunk)}
+    if not isinstance(pool, pools.RecordFilePool):  # a record file's run.json stays as it always was
+        run_info["pool"] = pool.describe()
     chunked.check_run(args.out, run_info, SelfPlayError)
     chunks = chunked.shard_chunks(n_pool, args.shard, args.num_shards, args.chunk)
     todo = [c for c in range(len(chunks))
@@ -220,12 +271,32 @@ def run(args) -> dict[str, Any]:
         with open(part_stem(args.out, name, args.shard, args.num_shards, c) + ".json") as f:
             before += json.load(f)["games"]
     t0 = time.perf_counter()
+    # the pool streams in index order; the next chunk's images are read while this one plays
+    stream = pool.read(i for c in todo for i in chunks[c])
+    prefetch = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="pool")
+    take = lambda n: list(itertools.islice(stream, n))  # noqa: E731
+    ahead = prefetch.submit(take, len(chunks[todo[0]])) if todo else None
+    streamed = not isinstance(pool, pools.RecordFilePool)
     try:
-        for c in todo:
+        for j, c in enumerate(todo):
             idx = chunks[c]
-            pool = [reader[i] for i in idx]
-            records, counts = play_chunk(engine, None if args.no_caption else agents["captioner"], pool, idx,
-                                         settings, roles)
+            items = ahead.result()
+            if [it[0] for it in items] != idx:
+                raise SelfPlayError(f"pool {pool.name}: chunk {c} read images {[it[0] for it in items][:4]}..., "
+                                    f"expected {idx[:4]}... (the pool's files changed under the run?)")
+            ahead = prefetch.submit(take, len(chunks[todo[j + 1]])) if j + 1 < len(todo) else None
+            rejected = collections.Counter(reason for _, rec, reason, _ in items if rec is None)
+            if j == 0 and rejected.get(MISSING_IMAGE, 0) == len(items):
+                example = next(msg for _, rec, _, msg in items if rec is None)
+                raise SelfPlayError(f"pool {pool.name}: not one image of chunk {c} ({len(items)} images) was found, "
+                                    f"e.g. {example}: check the image paths of --pool")
+            good = [(i, rec) for i, rec, _, _ in items if rec is not None]
+            records, counts = play_chunk(engine, None if args.no_caption else agents["captioner"],
+                                         [rec for _, rec in good], [i for i, _ in good], settings, roles)
+            if streamed:  # images the source could not read or left without boxes, by reason
+                counts["records"] = len(items)
+                counts["pool_rejected"] = sum(rejected.values())
+                counts.update({f"pool_rejected_{k}": v for k, v in sorted(rejected.items())})
             chunked.publish(part_stem(args.out, name, args.shard, args.num_shards, c), counts, records)
             played, kept = played + counts["games"], kept + counts["kept"]
             games = max(counts["games"], 1)
@@ -237,9 +308,10 @@ def run(args) -> dict[str, Any]:
             bar.update(len(idx))
             bar.set_postfix(kept=f"{kept}/{played}")
     finally:
+        prefetch.shutdown(wait=True, cancel_futures=True)
+        stream.close()
         bar.close()
         writer.close()
-        reader.close()
     summary = summarize_parts(args.out)
     summary["this_run"] = {"games": played, "kept": kept, "seconds": round(time.perf_counter() - t0, 2)}
     if args.num_shards == 1 and summary["chunks_done"] == summary["chunks_total"]:
@@ -260,7 +332,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tokenizer", default=None, help="tokenizer model (default: the checkpoint config's)")
     p.add_argument("--data", help="data directory holding <split>.arrayrecord")
     p.add_argument("--split", default="unlabeled")
-    p.add_argument("--pool", default=None, help="the pool's record file instead of --data/--split")
+    p.add_argument("--pool", action="append", default=None, metavar="SPEC",
+                   help="the pool instead of --data/--split: a record file, sa1b:PATH[,PATH...] or "
+                        "openimages:CSV[,CLASSES]:IMAGE_ROOT (data_pipelines/pools.py), streamed; repeat the flag "
+                        "to play on several, one after the other")
+    p.add_argument("--include_crowd", action="store_true", help="openimages pools: keep IsGroupOf boxes")
+    p.add_argument("--no_verify_images", action="store_true",
+                   help="streamed pools: read image headers only, skip the full decode that rejects corrupt files")
     p.add_argument("--max_records", type=int, default=None, help="the first N pool records only")
     p.add_argument("--round", type=int, default=1, help="the round the data is for: source selfplay_r<round>")
     p.add_argument("--name", default=None, help="the merged file's name (default selfplay_r<round>)")
@@ -276,6 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop_threshold", type=float, default=None)
     p.add_argument("--no_caption", action="store_true", help="do not caption the kept games' images")
     p.add_argument("--skip_invalid", action="store_true", help="skip (and count) pool records that do not validate")
+    sa1b.add_filter_flags(p, prefix="--sa1b_", sep="_")
     p.add_argument("--no_progress", action="store_true")
     cli.add_debug_flag(p)
     return p

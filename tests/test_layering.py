@@ -28,6 +28,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
               "sinvig_jax.compile_cache", "sinvig_jax.metric_writers", "sinvig_jax.chunked", "data_pipelines._common",
               "data_pipelines.convert",
               "data_pipelines.detection", "data_pipelines.guesswhat", "data_pipelines.invig", "data_pipelines.refcoco",
+              "data_pipelines.sa1b", "data_pipelines.pools", "data_pipelines.samples",
               "data_pipelines.visdial", "data_pipelines.tfds_records"), ("foundation",)),
     ("text", ("sinvig_jax.tokenizer", "sinvig_jax.prompts"), ("foundation", "host")),
     ("model", ("sinvig_jax.models", "sinvig_jax.models.*", "sinvig_jax.optim"), ("foundation", "host", "text")),

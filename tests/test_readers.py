@@ -7,17 +7,20 @@ import os
 import pickle
 import subprocess
 import sys
+import tarfile
 
 import numpy as np
 import pytest
 from PIL import Image
 
+from data_pipelines import pools
 from data_pipelines._common import ConversionStats
 from data_pipelines.detection import read_coco_detection, read_openimages
 from data_pipelines.guesswhat import NEUTRAL_REQUEST, read_guesswhat
 from data_pipelines.invig import read_invig
 from data_pipelines.records import RecordReader
 from data_pipelines.refcoco import read_refcoco
+from data_pipelines.sa1b import LABEL, BoxFilters, read_sa1b
 from data_pipelines.visdial import read_visdial
 
 
@@ -273,3 +276,115 @@ def test_cli_writes_readable_arrayrecord(tmp_path, imgs):
     finally:
         reader.close()
     assert not [f for f in os.listdir(out.parent) if ".tmp-" in f]  # atomic write left no temp file
+
+
+# -- SA-1B and streamed pools ----------------------------------------------------------------------
+def _sa1b_ann(ann_id, bbox, iou=0.95, stab=0.97):
+    return {"id": ann_id, "bbox": bbox, "area": int(bbox[2] * bbox[3]),
+            "segmentation": {"size": [40, 50], "counts": "x"}, "predicted_iou": iou, "stability_score": stab,
+            "crop_box": [0, 0, 50, 40], "point_coords": [[1, 1]]}
+
+
+def _sa1b_pair(image_id, anns, size=(50, 40)):
+    buf = io.BytesIO()
+    Image.fromarray(np.random.default_rng(image_id).integers(0, 255, (size[1], size[0], 3), np.uint8)).save(buf, "JPEG")
+    meta = {"image": {"image_id": image_id, "width": 50, "height": 40, "file_name": f"sa_{image_id}.jpg"},
+            "annotations": anns}
+    return buf.getvalue(), json.dumps(meta).encode()
+
+
+def _write_sa1b(tmp_path):
+    """An extracted shard (sa_2, sa_10, sa_11: numeric order, not name order) and a tar shard (sa_20, sa_21,
+    sa_22) with the masks the filters keep and drop."""
+    good = [_sa1b_ann(1, [2, 2, 10, 10]), _sa1b_ann(2, [20, 5, 20, 20]), _sa1b_ann(3, [5, 20, 12, 12], iou=0.99)]
+    drop = [_sa1b_ann(4, [0, 0, 3, 3]),  # 9 px of 2000: below min_area_frac
+            _sa1b_ann(5, [0, 0, 50, 40], iou=0.99, stab=0.99),  # the whole image: above max_area_frac
+            _sa1b_ann(6, [30, 25, 10, 10], iou=0.5),  # low predicted_iou
+            _sa1b_ann(7, [30, 25, 10, 10], stab=0.5),  # low stability
+            _sa1b_ann(8, [20, 5, 19, 20])]  # near-copy of 2 (IoU 0.95), smaller: ranked after it
+    pairs = {2: _sa1b_pair(2, good + drop), 10: _sa1b_pair(10, good[:1]), 11: _sa1b_pair(11, drop[:4]),
+             20: _sa1b_pair(20, good[1:]), 21: _sa1b_pair(21, good), 22: _sa1b_pair(22, good)}
+    d = tmp_path / "sa1b" / "sa_000001"
+    d.mkdir(parents=True)
+    for i in (2, 10, 11):
+        (d / f"sa_{i}.jpg").write_bytes(pairs[i][0])
+        (d / f"sa_{i}.json").write_bytes(pairs[i][1])
+    with tarfile.open(tmp_path / "sa1b" / "sa_000000.tar", "w") as tar:
+        for i in (21, 20, 22):  # member order is not the index order
+            for suffix, data in zip((".json", ".jpg"), pairs[i][::-1], strict=True):
+                if (i, suffix) == (22, ".jpg"):
+                    continue  # a pair without its image
+                info = tarfile.TarInfo(f"sa_{i}{suffix}")
+                info.size = len(data)
+                tar.addfile(info, io.BytesIO(data))
+    return tmp_path / "sa1b"
+
+
+def test_sa1b_dir_and_tar_shard_with_the_box_filters(tmp_path):
+    root = _write_sa1b(tmp_path)
+    stats = ConversionStats()
+    recs = list(read_sa1b(str(root), stats=stats))
+    # units in name order (the tar, then the directory), images by numeric id within each
+    assert [r.image_id for r in recs] == ["sa_20", "sa_21", "sa_2", "sa_10"]
+    assert stats.rejected == {"missing_image": 1, "no_boxes": 1}  # sa_22 has no jpg; sa_11 keeps no mask
+    r = next(r for r in recs if r.image_id == "sa_2")
+    assert r.meta["ann_ids"] == [2, 3, 1]  # largest first; 4-8 filtered out
+    np.testing.assert_array_equal(r.boxes, [[20, 5, 40, 25], [5, 20, 17, 32], [2, 2, 12, 12]])
+    assert r.labels == [LABEL] * 3 and r.target == -1 and r.source == "sa1b" and (r.width, r.height) == (50, 40)
+    assert r.meta["global_image_id"] == "sa1b_2" and recs[0].meta["unit"] == "sa_000000.tar"
+    # the tar's images are the same records as the directory's would be
+    assert recs[1].boxes.tolist() == r.boxes.tolist() and recs[1].image == _sa1b_pair(21, [])[0]
+    # every filter is a knob: ranked by score, at most 2, overlaps allowed, no area cap
+    f = BoxFilters(rank="score", max_boxes=2, max_overlap_iou=1.0, max_area_frac=1.0)
+    (r2,) = [x for x in read_sa1b(str(root / "sa_000001"), filters=f) if x.image_id == "sa_2"]
+    assert r2.meta["ann_ids"] == [5, 3]  # 5 (the whole image, 0.99 x 0.99) now passes and ranks first
+    # shards of the stable index: disjoint, together every image
+    halves = [[x.image_id for x in read_sa1b(str(root), shard=s, num_shards=2)] for s in (0, 1)]
+    assert halves == [["sa_20", "sa_10"], ["sa_21", "sa_2"]]  # indices 0, 2 (sa_22), 4 and 1, 3, 5 (sa_11)
+    with pytest.raises(FileNotFoundError, match="holds no SA-1B tar shard"):
+        list(read_sa1b(str(tmp_path / "nothing")))
+    with pytest.raises(ValueError, match="max_area_frac"):
+        BoxFilters(min_area_frac=0.6)
+
+
+def test_streamed_pools_index_like_a_record_file(tmp_path, imgs):
+    root = _write_sa1b(tmp_path)
+    csv = ("ImageID,Source,LabelName,Confidence,XMin,XMax,YMin,YMax,IsOccluded,IsTruncated,IsGroupOf,IsDepiction,"
+           "IsInside\n"
+           "a1b2c3,xclick,/m/01,1,0.1,0.5,0.25,1.0,0,0,0,0,0\n"
+           "b0,xclick,/m/01,1,0.1,0.5,0.25,1.0,0,0,0,0,0\n"
+           "b0,xclick,/m/02,1,0.0,0.2,0.0,0.5,0,0,0,0,0\n"
+           "c9,xclick,/m/01,1,0.1,0.5,0.25,1.0,0,0,0,0,0\n"
+           "a1b2c3,xclick,/m/02,1,0.0,0.2,0.0,0.5,0,0,0,0,0\n")  # out of order: rejected
+    (tmp_path / "boxes.csv").write_text(csv)
+    (tmp_path / "classes.csv").write_text("/m/01,Mug\n/m/02,Person\n")
+    for name in ("b0", "c9"):
+        (tmp_path / "oi" / "train").mkdir(parents=True, exist_ok=True)
+        (tmp_path / "oi" / "train" / f"{name}.jpg").write_bytes(imgs["oi"])
+    (tmp_path / "oi" / "a1b2c3.jpg").write_bytes(imgs["oi"])
+    oi = f"openimages:{tmp_path / 'boxes.csv'},{tmp_path / 'classes.csv'}:{tmp_path / 'oi'}"
+    pool = pools.open_pool([f"sa1b:{root}", oi])
+    try:
+        assert len(pool) == 6 + 4 and pool.name == "sa1b+openimages"
+        items = list(pool.read(range(10)))
+        assert [i for i, *_ in items] == list(range(10))
+        assert [(r.image_id if r else reason) for _, r, reason, _ in items] == [
+            "sa_20", "sa_21", "missing_image", "sa_2", "sa_10", "no_boxes", "a1b2c3", "b0", "c9", "bad_annotation"]
+        # a record from the stream is what the converter writes
+        (b0,) = [r for r in read_openimages(tmp_path / "boxes.csv", tmp_path / "oi",
+                                            class_names=tmp_path / "classes.csv") if r.image_id == "b0"]
+        assert items[7][1].to_bytes() == b0.to_bytes() and items[7][1].labels == ["Mug", "Person"]
+        # any increasing subset streams alone, across the sources' border
+        assert [(i, r.image_id) for i, r, *_ in pool.read([4, 8])] == [(4, "sa_10"), (8, "c9")]
+        counts = pool.unit_counts()
+        assert sorted(counts.values()) == [3, 3, 4]
+    finally:
+        pool.close()
+    # counted before: no counting pass, the same index
+    again = pools.open_pool([f"sa1b:{root}", oi], counts=counts)
+    assert again.pools[0]._counts == [3, 3] and again.pools[1]._count == 4 and len(again) == 10
+    assert again.fingerprint() == pool.fingerprint()
+    for bad, match in (("openimages:x.csv", "openimages:CSV"), (f"openimages:{tmp_path}/no.csv:{tmp_path}", "no.csv"),
+                       ("sa1b:", "needs a path")):
+        with pytest.raises((pools.PoolSpecError, FileNotFoundError), match=match):
+            pools.open_pool(bad)
