@@ -350,7 +350,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.slow  # 37-46 s on the 2 shared cores (Gradio, Chromium and nine model turns)
+@pytest.mark.slow  # 37-46 s on the 2 shared cores (Gradio, Chromium and nine model turns), a reload
 @pytest.mark.skipif(not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)),
                     reason="needs Debian's chromium and chromium-driver (apt-get install -y chromium chromium-driver)")
 def test_whole_study_in_a_browser(tmp_path, agents):
@@ -401,6 +401,17 @@ def test_whole_study_in_a_browser(tmp_path, agents):
         for slot in range(3):
             wait.until(lambda d, s=slot: f"Model {s + 1} of 3" in status_text())
             driver.save_screenshot(str(shots / f"hri_2_model{slot + 1}_start.png")) if slot == 0 else None
+            if slot == 1:  # a reload: the same name goes on with model 2, its chat as it was
+                chat_before = driver.find_element(By.ID, "chat").text
+                driver.refresh()
+                visible("screen-welcome")
+                wait.until(lambda d: d.execute_script("return document.readyState") == "complete")
+                time.sleep(2)
+                visible("name").find_element(By.TAG_NAME, "textarea").send_keys("browser participant")
+                click("start")
+                visible("screen-chat")
+                wait.until(lambda d: "Welcome back" in status_text() and "Model 2 of 3" in status_text())
+                assert driver.find_element(By.ID, "chat").text == chat_before
             for _ in range(10):
                 if "answered with a box" in status_text():
                     break
@@ -426,8 +437,10 @@ def test_whole_study_in_a_browser(tmp_path, agents):
         demo.close()
 
     conn = sqlite3.connect(db_path)
-    (pid, order, finished), = conn.execute("SELECT id, model_order, finished FROM participants").fetchall()
-    assert finished is not None
+    (pid, order, finished, resumes), = conn.execute("SELECT id, model_order, finished, resumes FROM participants"
+                                                    ).fetchall()
+    assert finished is not None and resumes == 1
+    assert conn.execute("SELECT COUNT(*) FROM turns WHERE kind='request'").fetchone()[0] == 3
     assert conn.execute("SELECT COUNT(*) FROM outcomes WHERE participant_id=?", (pid,)).fetchone()[0] == 3
     ranks = conn.execute("SELECT model, label, rank FROM rankings ORDER BY slot").fetchall()
     assert ranks == [(m, lab, r) for m, lab, r in zip(json.loads(order), ("best", "middle", "worst"), (1., 2., 3.),
