@@ -350,7 +350,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.slow  # 37-46 s on the 2 shared cores (Gradio, Chromium and nine model turns), a reload
+@pytest.mark.slow  # Gradio, Chromium, nine model turns and a reload: 126-142 s on the 2 cores at load 10-13
 @pytest.mark.skipif(not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)),
                     reason="needs Debian's chromium and chromium-driver (apt-get install -y chromium chromium-driver)")
 def test_whole_study_in_a_browser(tmp_path, agents):
