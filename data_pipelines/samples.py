@@ -71,9 +71,9 @@ def _dialogue(objects, t: int, rng: np.random.Generator) -> tuple[str, list[tupl
 
 
 def write_samples(out: str, n_images: int = 12, seed: int = 0) -> dict[str, str]:
-    """Writes every source's files under `out` (n_images >= 4 images per image set); returns their paths."""
-    if n_images < 4:
-        raise ValueError(f"write_samples needs n_images >= 4 (train, val and test InViG images), got {n_images}")
+    """Writes every source's files under `out` (n_images >= 6 images per image set); returns their paths."""
+    if n_images < 6:
+        raise ValueError(f"write_samples needs n_images >= 6 (train, val and test InViG images), got {n_images}")
     rng = np.random.default_rng(seed)
     p = {k: os.path.join(out, v) for k, v in {
         "coco_images": "coco", "coco_instances": "coco/annotations/instances_train2014.json",
@@ -156,7 +156,7 @@ def write_samples(out: str, n_images: int = 12, seed: int = 0) -> dict[str, str]
 
     # InViG (TiO rows) on the OpenImages images: the request is the answer of the first pair
     ids = sorted(oi_objects)
-    k = max(1, n_images // 6)  # val and test images, apart from train's
+    k = max(2, n_images // 6)  # val and test images, apart from train's
     for split, chosen in (("train", ids[:-2 * k]), ("val", ids[-2 * k:-k]), ("test", ids[-k:])):
         lines = []
         for j, image_id in enumerate(chosen):
