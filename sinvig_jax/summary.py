@@ -231,7 +231,7 @@ def training_memory(config: Any, mesh: dict[str, int], *, enc_len: int | None = 
     without = saved_activation_bytes(c, batch_per_device, enc_len, dec_len, remat=False)
     grid = c.image_size // resnet_stride(c.resnet_stages)
     enc_tokens = grid * grid + enc_len
-    layer_tokens = enc_tokens * c.enc_layers + dec_len * c.dec_layers + grid * grid * c.get("image_layers", 0)
+    layer_tokens = enc_tokens * c.enc_layers + dec_len * c.dec_layers
     layer = int(max(without - with_remat, 0) * enc_tokens / max(layer_tokens, 1))  # one encoder layer's share
     logits_grad = batch_per_device * dec_len * c.vocab_size * 4
     out.update(activations_remat=with_remat, activations_no_remat=without, layer_recompute=layer,
