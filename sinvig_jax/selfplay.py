@@ -59,6 +59,7 @@ from data_pipelines import pools, sa1b
 from data_pipelines import records as rec_lib
 from data_pipelines._common import MISSING_IMAGE
 from sinvig_jax import chunked, cli
+from sinvig_jax.checkpoint import WEIGHTS
 
 log = logging.getLogger("sinvig_jax.selfplay")
 
@@ -328,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="the model of every role (a train workdir)")
     for r in ROLES:
         p.add_argument(f"--{r}", default=None, help=f"the {r}'s checkpoint instead (default: --checkpoint)")
-    p.add_argument("--weights", default="auto", choices=("auto", "ema", "raw"))
+    p.add_argument("--weights", default="auto", choices=WEIGHTS)
     p.add_argument("--tokenizer", default=None, help="tokenizer model (default: the checkpoint config's)")
     p.add_argument("--data", help="data directory holding <split>.arrayrecord")
     p.add_argument("--split", default="unlabeled")

@@ -21,6 +21,7 @@ import threading
 import time
 
 from sinvig_jax import cli
+from sinvig_jax.checkpoint import WEIGHTS
 
 log = logging.getLogger("sinvig_jax.serve")
 
@@ -38,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "for sizing an accelerator, not for answers")
     p.add_argument("--tokenizer", default=None, help="tokenizer model (default: config.tokenizer.path)")
     p.add_argument("--which", default="latest", choices=["latest", "best"])
-    p.add_argument("--weights", default="auto", choices=["auto", "ema", "raw"])
+    p.add_argument("--weights", default="auto", choices=WEIGHTS)
     p.add_argument("--seed", type=int, default=0, help="--random_config's initialisation seed")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
