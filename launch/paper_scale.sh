@@ -162,6 +162,7 @@ step_evolve() {  # R1 .. R2: configs/evolve_huge.py from R0 (each round: self-pl
   if [ "$SMOKE" = 1 ]; then  # its tiny model, on the smoke's records: one round
     cfg=configs/evolve_huge.py:smoke
     extra=(--config.world_size=none --config.rounds=1 --config.train.tokenizer.vocab_size="$VOCAB"
+      --config.train.mesh.fsdp=-1
       "--config.train.data.mixture={\"invig_train\": 0.5, \"guesswhat_train\": 0.5, \"refcoco_train\": 0.5}"
       --config.train.data.val=invig_val "--config.dialogue_sources=(\"invig_train\", \"guesswhat_train\")"
       --config.selfplay.split=pool_sa1b_openimages --config.eval.val=invig_val --config.eval.test=invig_test
