@@ -4,8 +4,15 @@
 
 Builds the step as bench_train.py does (synthetic batch of the config's shapes), traces `--steps` steps
 with a perfetto trace, maps each XLA thunk event to its instruction's `op_name` metadata in the compiled
-HLO, and prints milliseconds per step by category (matmul/conv, norms, dropout, other) and the largest
-groups (model scope, forward or backward). The profiler adds ~10% to the step.
+HLO, and prints milliseconds per step by op class and the largest groups (model scope, forward or
+backward). The profiler adds ~10% to the step.
+
+Op classes: 'convolutions' (the ResNet's convolutions, also when computed as dots: model.conv_impl),
+'dots' (every other matrix product: attention, FFNs, projections, logits), 'normalisation' (LayerNorm,
+BatchNorm / GroupNorm, RMSNorm, forward and backward), 'dropout' (masks and their random bits), 'other
+elementwise + losses' (the rest of the gradient's computation: activations, softmax, losses, residual
+adds), 'optimizer' (everything outside the gradient: the update, clipping, the finite checks, metrics).
+Thunks whose instruction has no op_name (copies, some fused layouts) are listed apart, with the largest.
 """
 
 from __future__ import annotations
@@ -25,15 +32,58 @@ import jax
 from benchmarks.bench_train import build_arm
 from sinvig_jax import config_lib
 
+CATEGORIES = ("convolutions", "dots", "normalisation", "dropout", "other elementwise + losses", "optimizer")
+
 
 def category(op: str) -> str:
+    """The op class (one of CATEGORIES) of an HLO op_name."""
     if "Dropout" in op or "threefry" in op or "bernoulli" in op:
         return "dropout"
+    if "jvp(" not in op:  # outside value_and_grad: the optimizer's update and the step's bookkeeping
+        return "optimizer"
+    if "dot_general" in op or "conv_general_dilated" in op:
+        return "convolutions" if "/resnet/" in op else "dots"
     if "_ln" in op or "norm" in op.lower():
-        return "norms"
-    if "dot_general" in op or "conv" in op:
-        return "matmul/conv"
-    return "other"
+        return "normalisation"
+    return "other elementwise + losses"
+
+
+def op_names(hlo: str) -> dict[str, str]:
+    """{instruction name: op_name} of a compiled module's text. An instruction without an op_name of its
+    own (XLA made it: a layout change, a dot's operand in another order) takes that of the last
+    instruction with one inside the computation it calls, else that of its first user with one (a copy
+    is charged to the op that reads it)."""
+    meta, calls, comp_op, comp, users = {}, {}, {}, None, {}
+    for line in hlo.splitlines():
+        head = re.match(r"\s*(?:ENTRY\s+)?%?([\w.\-]+) .*\{\s*$", line)
+        if head and " = " not in line:
+            comp = head.group(1)
+            continue
+        mm = re.match(r"\s*(?:ROOT\s+)?%?([\w.\-]+) = (.*)", line)
+        if not mm:
+            continue
+        name, rest = mm.groups()
+        args = re.match(r"[^(]*\(([^)]*)\)", rest)
+        for operand in re.findall(r"%([\w.\-]+)", args.group(1) if args else ""):
+            users.setdefault(operand, []).append(name)
+        op = re.search(r'op_name="([^"]*)"', rest)
+        if op:
+            meta[name] = op.group(1)
+            if comp is not None:
+                comp_op[comp] = op.group(1)
+        else:
+            called = re.search(r"calls=%?([\w.\-]+)", rest)
+            if called:
+                calls[name] = called.group(1)
+    for name, comp in calls.items():
+        if comp in comp_op:
+            meta[name] = comp_op[comp]
+    for name, used_by in users.items():
+        if name not in meta:
+            op = next((meta[u] for u in used_by if u in meta), None)
+            if op is not None:
+                meta[name] = op
+    return meta
 
 
 def scope(op: str, depth: int = 3) -> str:
@@ -52,17 +102,14 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--top", type=int, default=15)
     p.add_argument("--depth", type=int, default=3, help="module-path parts per scope (deeper: finer groups)")
+    p.add_argument("--per_class", type=int, default=0, help="also the N largest scopes of each op class")
     rest, overrides = config_lib.split_config_args(sys.argv[1:] if argv is None else argv)
     a = p.parse_args(rest)
     config = config_lib.config_from_cli(a.config, overrides)
     m = config.model
     arm = build_arm(config, a.batch or config.data.batch_size, a.enc_len or m.max_enc_text_len,
                     a.dec_len or m.max_dec_len)
-    meta = {}
-    for line in arm["step"].as_text().splitlines():
-        mm = re.match(r"\s*%?([\w.\-]+) = .*?op_name=\"([^\"]*)\"", line)
-        if mm:
-            meta[mm.group(1)] = mm.group(2)
+    meta = op_names(arm["step"].as_text())
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d, create_perfetto_trace=True):
             for _ in range(a.steps):
@@ -70,26 +117,37 @@ def main(argv=None) -> int:
                 jax.block_until_ready(metrics["loss"])
         events = json.load(gzip.open(glob.glob(os.path.join(d, "**", "*.json.gz"), recursive=True)[0]))
     events = events["traceEvents"] if isinstance(events, dict) else events
-    by_cat, by_scope = collections.Counter(), collections.Counter()
-    unmapped = 0.0
+    by_cat, by_scope, unmapped = collections.Counter(), collections.Counter(), collections.Counter()
+    by_cat_scope = collections.Counter()
     for e in events:
         if e.get("ph") != "X":
             continue
         op = meta.get(e["name"])
         if op is None:
             if not e["name"].startswith(("$", "Thunk", "Pjit", "DevicePut")):
-                unmapped += e.get("dur", 0)
+                unmapped[re.sub(r"[.\d]+$", "", e["name"])] += e.get("dur", 0)
             continue
         by_cat[category(op)] += e.get("dur", 0)
         by_scope[scope(op, a.depth)] += e.get("dur", 0)
+        by_cat_scope[category(op), scope(op, a.depth)] += e.get("dur", 0)
     per_step = 1e3 * a.steps  # trace durations are in microseconds
-    print("| category | ms / step |\n|---|---|")
-    for k, v in by_cat.most_common():
+    print("| op class | ms / step |\n|---|---|")
+    for k in CATEGORIES:
+        print(f"| {k} | {by_cat[k] / per_step:.1f} |")
+    print(f"| (thunks without op_name) | {sum(unmapped.values()) / per_step:.1f} |")
+    print(f"| total | {(sum(by_cat.values()) + sum(unmapped.values())) / per_step:.1f} |")
+    print("\n| thunks without op_name (largest) | ms / step |\n|---|---|")
+    for k, v in unmapped.most_common(5):
         print(f"| {k} | {v / per_step:.1f} |")
-    print(f"| (thunks without op_name) | {unmapped / per_step:.1f} |")
     print(f"\n| scope (top {a.top}) | ms / step |\n|---|---|")
     for k, v in by_scope.most_common(a.top):
         print(f"| {k} | {v / per_step:.1f} |")
+    if a.per_class:
+        print(f"\n| op class: scope (top {a.per_class} of each) | ms / step |\n|---|---|")
+        for c in CATEGORIES:
+            for (_, k), v in sorted(((ck, v) for ck, v in by_cat_scope.items() if ck[0] == c),
+                                    key=lambda kv: -kv[1])[:a.per_class]:
+                print(f"| {c}: {k} | {v / per_step:.1f} |")
     return 0
 
 

@@ -19,10 +19,12 @@ Normalisation is a config choice (`norm`):
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 # depth -> (block type, blocks per stage)
@@ -40,6 +42,14 @@ NORMS = ("batch", "group", "frozen_batch")
 # skips the half-resolution activation and the max pool: at 96 px, width 16, batch 32 on 2 CPU
 # cores the stem's forward+backward is 6 ms against 81, 51 of them the pool's (benchmarks/bench_resnet.py).
 STEMS = ("conv", "patch")
+# How a convolution is computed (the same 'kernel' parameter, HWIO, either way): 'lax' = XLA's
+# convolution (nn.Conv); 'dot' = one matrix product over the channels of every kernel tap at once: a
+# 1x1 conv is a dot over the channels (of the strided input), a kxk conv gathers the k*k shifted
+# (strided) views of the padded input along the channels (im2col) and multiplies them by the kernel
+# as a (k*k*C_in, C_out) matrix. XLA:CPU runs a dot as one large GEMM, forward and backward, where
+# its convolutions (and their input / filter gradients) fall well short of the matmul peak
+# (benchmarks/bench_resnet.py --conv_impl).
+CONV_IMPLS = ("lax", "dot")
 
 
 def resnet_out_channels(depth: int, width: int, num_stages: int) -> int:
@@ -73,12 +83,88 @@ def norm_layer(kind: str, name: str, x: jnp.ndarray, *, train: bool, dtype: Any,
     raise ValueError(f"unknown norm {kind!r}; expected one of {NORMS}")
 
 
+def _taps(x: jnp.ndarray, k: int, s: int) -> list[jnp.ndarray]:
+    """The k*k strided views of a padded NHWC `x` under a k x k / s window, in row-major tap order: tap
+    (i, j) of output pixel (y, x) is input (s*y + i, s*x + j)."""
+    ho, wo = (x.shape[1] - k) // s + 1, (x.shape[2] - k) // s + 1
+    return [x[:, i:i + s * (ho - 1) + 1:s, j:j + s * (wo - 1) + 1:s] for i in range(k) for j in range(k)]
+
+
+def _pad(x: jnp.ndarray, p: int, value: float = 0.0) -> jnp.ndarray:
+    return jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)), constant_values=value) if p else x
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3))
+def max_pool(x: jnp.ndarray, k: int, s: int, p: int) -> jnp.ndarray:
+    """nn.max_pool(x, (k, k), (s, s), padding=[(p, p)] * 2) of an NHWC `x`, as the max of its k*k strided
+    views (elementwise, one fusion) instead of XLA's reduce-window; its gradient goes to the first
+    maximum of each window in row-major order, as reduce-window's select-and-scatter does, ties included,
+    so values and gradients are the same bit for bit. On XLA:CPU ~3x faster forward + backward
+    (the conv stem's 64x64x64 pool at batch 32)."""
+    return functools.reduce(jnp.maximum, _taps(_pad(x, p, -jnp.inf), k, s))
+
+
+def _max_pool_fwd(x, k, s, p):
+    y = max_pool(x, k, s, p)
+    return y, (x, y)
+
+
+def _max_pool_bwd(k, s, p, res, g):
+    x, y = res
+    taps, taps_vjp = jax.vjp(lambda x: _taps(_pad(x, p, -jnp.inf), k, s), x)
+    taken = jnp.zeros(y.shape, bool)
+    cotangents = []
+    for t in taps:  # each window's gradient to its first maximum
+        hit = (t == y) & ~taken
+        taken = taken | hit
+        cotangents.append(jnp.where(hit, g, jnp.zeros_like(g)))
+    return taps_vjp(cotangents)
+
+
+max_pool.defvjp(_max_pool_fwd, _max_pool_bwd)
+
+
+class DotConv(nn.Module):
+    """A bias-free square convolution computed as one dot (`CONV_IMPLS` 'dot'), NHWC in and out. Its
+    parameter is nn.Conv's: 'kernel' [k, k, C_in, features], lecun_normal, so checkpoints and
+    initial values are the same under either implementation."""
+
+    features: int
+    kernel_size: int
+    strides: int = 1
+    padding: int = 0  # on every side of both spatial axes
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        k, s, p = self.kernel_size, self.strides, self.padding
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features),
+                            self.param_dtype)
+        x, kernel = x.astype(self.dtype), kernel.astype(self.dtype)
+        # the taps side by side along the channels, in the kernel's row-major (i, j, c) order
+        taps = _taps(_pad(x, p), k, s)
+        cols = taps[0] if len(taps) == 1 else jnp.concatenate(taps, axis=-1)
+        return jnp.einsum("bhwc,cf->bhwf", cols, kernel.reshape(-1, self.features))
+
+
+def conv_layer(impl: str, features: int, k: int, s: int, padding: int, *, dtype: Any, param_dtype: Any,
+               name: str) -> nn.Module:
+    """The bias-free k x k / s convolution of `impl` (one of CONV_IMPLS), `padding` on every side."""
+    if impl == "lax":
+        return nn.Conv(features, (k, k), (s, s), padding=[(padding, padding)] * 2, use_bias=False,
+                       dtype=dtype, param_dtype=param_dtype, name=name)
+    if impl == "dot":
+        return DotConv(features, k, s, padding, dtype=dtype, param_dtype=param_dtype, name=name)
+    raise ValueError(f"unknown model.conv_impl {impl!r}; expected one of {CONV_IMPLS}")
+
+
 def _conv_and_norm(block: nn.Module, train: bool):
     """The bias-free 'same' conv and the configured norm that every residual block is built from."""
 
-    def conv(f: int, k: int, s: int, name: str) -> nn.Conv:
-        return nn.Conv(f, (k, k), (s, s), padding=[(k // 2, k // 2)] * 2, use_bias=False,
-                       dtype=block.dtype, param_dtype=block.param_dtype, name=name)
+    def conv(f: int, k: int, s: int, name: str) -> nn.Module:
+        return conv_layer(block.conv_impl, f, k, s, k // 2, dtype=block.dtype, param_dtype=block.param_dtype,
+                          name=name)
 
     def norm(name: str, y: jnp.ndarray, zero_init: bool = False) -> jnp.ndarray:
         return norm_layer(block.norm, name, y, train=train, dtype=block.dtype,
@@ -94,6 +180,7 @@ class BasicBlock(nn.Module):
     strides: int = 1
     norm: str = "group"
     groups: int = 32
+    conv_impl: str = "lax"  # one of CONV_IMPLS
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 
@@ -115,6 +202,7 @@ class BottleneckBlock(nn.Module):
     strides: int = 1
     norm: str = "group"
     groups: int = 32
+    conv_impl: str = "lax"  # one of CONV_IMPLS
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 
@@ -139,6 +227,7 @@ class ResNet(nn.Module):
     norm: str = "group"
     groups: int = 32  # GroupNorm groups at most (gcd with the channels)
     stem: str = "conv"  # one of STEMS
+    conv_impl: str = "lax"  # one of CONV_IMPLS
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 
@@ -156,19 +245,19 @@ class ResNet(nn.Module):
         if self.stem == "patch":
             if x.shape[1] % 4 or x.shape[2] % 4:
                 raise ValueError(f"the patch stem needs image sides divisible by 4, got {x.shape[1]}x{x.shape[2]}")
-            conv = nn.Conv(self.width, (4, 4), (4, 4), padding="VALID", use_bias=False, dtype=self.dtype,
-                           param_dtype=self.param_dtype, name="stem_conv")
+            k, s, pad = 4, 4, 0
         else:
-            conv = nn.Conv(self.width, (7, 7), (2, 2), padding=[(3, 3), (3, 3)], use_bias=False,
-                           dtype=self.dtype, param_dtype=self.param_dtype, name="stem_conv")
+            k, s, pad = 7, 2, 3
+        conv = conv_layer(self.conv_impl, self.width, k, s, pad, dtype=self.dtype, param_dtype=self.param_dtype,
+                          name="stem_conv")
         x = nn.relu(norm_layer(self.norm, "stem_norm", conv(x), train=train, dtype=self.dtype,
                                param_dtype=self.param_dtype, groups=self.groups))
         if self.stem == "conv":
-            x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=[(1, 1), (1, 1)])
+            x = max_pool(x, 3, 2, 1)
         for stage in range(self.num_stages):
             for i in range(counts[stage]):
                 strides = 2 if (stage > 0 and i == 0) else 1
                 x = block_cls(self.width * 2**stage, strides=strides, norm=self.norm,
-                              groups=self.groups, dtype=self.dtype, param_dtype=self.param_dtype,
-                              name=f"stage{stage + 1}_block{i + 1}")(x, train=train)
+                              groups=self.groups, conv_impl=self.conv_impl, dtype=self.dtype,
+                              param_dtype=self.param_dtype, name=f"stage{stage + 1}_block{i + 1}")(x, train=train)
         return x

@@ -1,0 +1,95 @@
+"""The train step's fast paths compute what the plain ones do: convolutions as dots (model.conv_impl), the
+max pool as the max of its strided views, with the same parameters, values and gradients."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sinvig_jax.models.resnet import ResNet, conv_layer, max_pool
+
+
+class _OneConv(nn.Module):
+    impl: str
+    features: int
+    k: int
+    s: int
+    p: int
+
+    @nn.compact
+    def __call__(self, x):
+        return conv_layer(self.impl, self.features, self.k, self.s, self.p, dtype=jnp.float32,
+                          param_dtype=jnp.float32, name="conv")(x)
+
+
+@pytest.mark.parametrize("k,s,p", [(1, 1, 0), (1, 2, 0), (3, 1, 1), (3, 2, 1), (7, 2, 3), (4, 4, 0)])
+def test_dot_conv_is_the_lax_conv(k, s, p):
+    """Same 'kernel' (shape and initial values), the same outputs and gradients to float rounding, for
+    every conv the ResNet has: 1x1 (and strided, the projections), 3x3 (strided), the 7x7/2 and 4x4/4 stems."""
+    x = jnp.asarray(np.random.default_rng(0).standard_normal((2, 12, 12, 5)), jnp.float32)
+    lax_conv, dot_conv = _OneConv("lax", 6, k, s, p), _OneConv("dot", 6, k, s, p)
+    v_lax, v_dot = lax_conv.init(jax.random.key(1), x), dot_conv.init(jax.random.key(1), x)
+    np.testing.assert_array_equal(v_lax["params"]["conv"]["kernel"], v_dot["params"]["conv"]["kernel"])
+    assert v_dot["params"]["conv"]["kernel"].shape == (k, k, 5, 6)
+
+    def out_and_grads(module, v):
+        y = module.apply(v, x)
+        gx, gp = jax.grad(lambda x, v: (module.apply(v, x) ** 2).sum(), argnums=(0, 1))(x, v)
+        return y, gx, gp["params"]["conv"]["kernel"]
+
+    for a, b in zip(out_and_grads(lax_conv, v_lax), out_and_grads(dot_conv, v_dot), strict=True):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.abs(a).max()))
+
+
+def test_max_pool_is_nn_max_pool_bit_for_bit():
+    """Values and gradients equal to reduce-window's, ties included (flat, ReLU-zero and border windows)."""
+    rng = np.random.default_rng(0)
+    x = np.maximum(rng.standard_normal((2, 10, 10, 3)), 0).astype(np.float32)
+    x[:, :4, :4] = 0.5  # a flat region: every window in it is a tie
+    x = jnp.asarray(x)
+    w = jnp.asarray(rng.standard_normal((2, 5, 5, 3)), jnp.float32)
+
+    def ref(x):
+        return nn.max_pool(x, (3, 3), strides=(2, 2), padding=[(1, 1), (1, 1)])
+
+    def taps(x):
+        return max_pool(x, 3, 2, 1)
+
+    np.testing.assert_array_equal(taps(x), ref(x))
+    g_ref, g_taps = (jax.grad(lambda x, f=f: (f(x) * w).sum())(x) for f in (ref, taps))
+    np.testing.assert_array_equal(g_taps, g_ref)
+    assert float(jnp.abs(g_ref[:, :4, :4]).sum()) > 0  # the tied region gets gradient
+
+
+@pytest.mark.parametrize("depth,stages,stem", [(10, 2, "patch"), (50, 1, "conv")])
+def test_resnet_conv_impls_share_parameters_and_agree(depth, stages, stem):
+    """Both implementations of a whole backbone (BatchNorm, train mode): one parameter tree and batch
+    statistics, equal initial values, the same features and gradients to float rounding."""
+    x = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (2, 16, 16, 3)), jnp.float32)
+    nets = [ResNet(depth, 8, stages, norm="batch", stem=stem, conv_impl=impl) for impl in ("lax", "dot")]
+    v = [jax.jit(n.init)(jax.random.key(0), x) for n in nets]
+    assert jax.tree.structure(v[0]) == jax.tree.structure(v[1])
+    for a, b in zip(jax.tree.leaves(v[0]), jax.tree.leaves(v[1]), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+    def run(net, variables):
+        def loss(params):
+            out, stats = net.apply({**variables, "params": params}, x, train=True, mutable=["batch_stats"])
+            return (out ** 2).mean(), (out, stats)
+
+        return jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"])
+
+    (l0, (o0, s0)), g0 = run(nets[0], v[0])
+    (l1, (o1, s1)), g1 = run(nets[1], v[1])
+    np.testing.assert_allclose(l0, l1, rtol=1e-5)
+    np.testing.assert_allclose(o0, o1, rtol=1e-4, atol=1e-5)
+    for a, b in zip(jax.tree.leaves((g0, s0)), jax.tree.leaves((g1, s1)), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * max(1.0, float(jnp.abs(a).max())))
+
+
+def test_unknown_conv_impl_is_named():
+    x = jnp.zeros((1, 8, 8, 3))
+    with pytest.raises(ValueError, match="conv_impl 'fft'"):
+        ResNet(10, 8, 1, conv_impl="fft").init(jax.random.key(0), x)
