@@ -102,9 +102,15 @@ def test_report_reads_every_round_and_draws_the_plot(tmp_path):
         _eval_json(tmp_path / f"r{k}/eval/test.json", mt_vg=v - 0.01, ivg=i, ivg_user=i + 0.05)
         _eval_json(tmp_path / f"r{k}/eval/hri.json", hri=0.4 + k / 10)
     loop.stage(str(tmp_path / "r1"), "mix", lambda: {"sizes": {"gen_r1": 9}, "steps": 12, "generated": 9})
+    with open(tmp_path / "r1/eval/test.json") as f:  # a split too small to rank candidates: no retrieval
+        test = json.load(f)
+    test["sections"]["mt_vqg"] = {"text": {"CIDEr": 0.5}, "retrieval": None}
+    with open(tmp_path / "r1/eval/test.json", "w") as f:
+        json.dump(test, f)
     c = evolve_tabletop.get_config("smoke")
     c.rounds = 1
     data = report.write(str(tmp_path), c)
+    assert data["rounds"][1]["mt_vqg"] == {"CIDEr": 0.5, "R@1": None, "R@5": None, "mean_rank": None}
     assert [r["ivg"] for r in data["rounds"]] == [0.50, 0.58] and data["rounds"][1]["hri_formal"] == 0.2
     md = (tmp_path / "report.md").read_text()
     assert "| R1 | 74.0 | 73.0 | 58.0 | 63.0 | 50.0 | 20.0 |" in md and "| 9 | 12 |" in md

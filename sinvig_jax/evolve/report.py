@@ -42,9 +42,9 @@ def round_row(workdir: str, k: int) -> dict[str, Any] | None:
     for role in ("mt_vqg", "mt_vqa"):
         s = sec(test, role)
         if s:
-            row[role] = {**{k2: v for k2, v in s.get("text", {}).items() if v is not None},
-                         **{f"R@{n}": s.get("retrieval", {}).get(f"r{n}") for n in (1, 5)},
-                         "mean_rank": s.get("retrieval", {}).get("mean_rank")}
+            ret = s.get("retrieval") or {}  # None where the split had too few examples to rank candidates
+            row[role] = {**{k2: v for k2, v in (s.get("text") or {}).items() if v is not None},
+                         **{f"R@{n}": ret.get(f"r{n}") for n in (1, 5)}, "mean_rank": ret.get("mean_rank")}
     h = sec(hri, "hri")
     if h:
         row["hri"] = h.get("success_rate")
