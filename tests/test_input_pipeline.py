@@ -367,7 +367,7 @@ def test_corrupt_records_are_skipped_counted_and_named(tokenizer, tmp_path, capl
         _record(100, image=b"\x89PNG\r\n\x1a\n garbage", image_id="bad_png"),
         _record(101, boxes=[[2, 2, 10, 8], [12, 4, 40, 14]], image_id="outside"),
         _record(102, turns=[("which one", "")], image_id="empty_turn"),
-        _record(103, target=-1, request="", turns=[], image_id="unlabeled"),
+        _record(103, target=-1, request="", turns=[], caption="", image_id="unlabeled"),  # detection is off
     ]
     good = [_record(i) for i in range(6)]
     rec_lib.write_records(tmp_path / "a.arrayrecord", good[:3] + bad + good[3:])
@@ -384,6 +384,105 @@ def test_corrupt_records_are_skipped_counted_and_named(tokenizer, tmp_path, capl
     for name in ("a:bad_png", "a:outside", "a:empty_turn", "a:unlabeled"):
         assert name in caplog.text, name
 
+
+
+# -- records without a target --------------------------------------------------------------------
+UNLABELED = dict(target=-1, request="", turns=[])
+
+
+def _tasks_of(exs):
+    return sorted(ip.TASKS[int(e["task_id"])].value for e in exs)
+
+
+def test_records_without_a_target_give_only_the_target_free_tasks(tokenizer, tmp_path):
+    cfg = _config(tmp_path, {}, tasks={t.value: 1.0 for t in Task})
+    rng = lambda: np.random.default_rng(0)  # noqa: E731
+    labeled = {ip.TASKS[int(e["task_id"])]: e for e in ip.expand_record(_record(), tokenizer, cfg, rng())}
+    captioned = _record(**UNLABELED, labels=[])
+    pool = _record(**UNLABELED, caption="")  # boxes and labels: detection data
+    for rec, task in ((captioned, Task.CAPTION), (pool, Task.DETECTION)):
+        (ex,) = ip.expand_record(rec, tokenizer, cfg, rng())
+        assert ip.TASKS[int(ex["task_id"])] == task
+        np.testing.assert_array_equal(ex["target_box"], np.zeros(4, np.float32))
+        for k in ex.keys() - {"target_box"}:  # the labeled record's example of that task, but for the target
+            np.testing.assert_array_equal(ex[k], labeled[task][k], err_msg=k)
+        (drawn,) = {int(ip.sample_example(rec, tokenizer, cfg, np.random.default_rng(i))["task_id"]) for i in range(20)}
+        assert drawn == ip.TASK_IDS[task]
+    both = _record(**UNLABELED)
+    assert _tasks_of(ip.expand_record(both, tokenizer, cfg, rng())) == ["caption", "detection"]
+    # no request or dialogue is validated where none is used
+    odd = _record(target=-1, request="", turns=[("which one", "")], labels=[])
+    assert _tasks_of(ip.expand_record(odd, tokenizer, cfg, rng())) == ["caption"]
+    with pytest.raises(rec_lib.InvalidRecordError, match="empty question or answer"):
+        ip.expand_record(_record(turns=[("which one", "")]), tokenizer, cfg, rng())  # a labeled one still is
+    # a box is still checked
+    with pytest.raises(rec_lib.InvalidRecordError, match="lies outside"):
+        ip.expand_record(_record(**UNLABELED, boxes=[[2, 2, 10, 8], [12, 4, 40, 14]]), tokenizer, cfg, rng())
+
+
+def test_unlabeled_records_giving_no_enabled_task_are_still_rejected(tokenizer, tmp_path):
+    dialogue = {t.value: 1.0 for t in Task if t not in (Task.CAPTION, Task.DETECTION)}
+    cfg = _config(tmp_path, {}, tasks=dialogue)
+    for rec in (_record(**UNLABELED, caption="", labels=[]), _record(**UNLABELED), _record(**UNLABELED, caption="")):
+        for make in (ip.expand_record, ip.sample_example):
+            with pytest.raises(rec_lib.InvalidRecordError, match=f"{rec.name}: unlabeled"):
+                make(rec, tokenizer, cfg, np.random.default_rng(0))
+    # detection on: a pool record without labels gives nothing; with labels it is detection data
+    cfg = _config(tmp_path, {}, tasks=dialogue | {"detection": 1.0})
+    with pytest.raises(rec_lib.InvalidRecordError, match="unlabeled"):
+        ip.sample_example(_record(**UNLABELED, caption="", labels=[]), tokenizer, cfg, np.random.default_rng(0))
+    ex = ip.sample_example(_record(**UNLABELED, caption=""), tokenizer, cfg, np.random.default_rng(0))
+    assert int(ex["task_id"]) == ip.TASK_IDS[Task.DETECTION]
+    # a mixture of such a pool under dialogue tasks is an error naming it, as before
+    rec_lib.write_records(tmp_path / "pool.arrayrecord", [_record(i, **UNLABELED, caption="") for i in range(5)])
+    it = ip.make_train_iterator(_config(tmp_path, {"pool": 1.0}, tasks=dialogue, batch=2), tokenizer,
+                                process_index=0, process_count=1)
+    with pytest.raises(ip.NoValidRecordError, match=r"'pool' .* all of its 5 records were skipped, the last as unlab"):
+        next(it)
+
+
+def test_caption_only_source_trains_caption_examples_only(tokenizer, tmp_path):
+    captions = [f"a red cup and {n} blue bowls" for n in ("one", "two", "three", "four", "five", "six")]
+    rec_lib.write_records(tmp_path / "cap.arrayrecord", [
+        _record(i, source="cap", **UNLABELED, labels=[], caption=c, **({"boxes": []} if i % 2 else {}))
+        for i, c in enumerate(captions)])  # half of them with no boxes at all
+    _write(tmp_path / "a.arrayrecord", 6, "a")
+    it = ip.make_train_iterator(_config(tmp_path, {"cap": 1.0}, batch=6), tokenizer, process_index=0,
+                                process_count=1)  # the default tasks: dialogue ones and caption
+    for batch in _take(it, 2):
+        assert (batch["task_id"] == ip.TASK_IDS[Task.CAPTION]).all() and (batch["turn"] == 0).all()
+        assert not batch["target_box"].any()
+        assert sorted(tokenizer.decode(t) for t in batch["dec_targets"]) == sorted(captions)
+    assert it.counters == {"examples": 12, "invalid": 0, "unlabeled": 0, "no_task": 0}
+    # beside a dialogue source: its rows alone are captions; the dialogue rows keep their targets
+    it = ip.make_train_iterator(_config(tmp_path, {"a": 1.0, "cap": 1.0}, batch=12), tokenizer, process_index=0,
+                                process_count=1)
+    batch = next(it)
+    cap = batch["source_id"] == 1
+    assert cap.sum() == 6 and (batch["task_id"][cap] == ip.TASK_IDS[Task.CAPTION]).all()
+    assert len(set(batch["task_id"][~cap].tolist())) > 1
+    np.testing.assert_array_equal(batch["target_box"][~cap], [[12, 4, 22, 14]] * 6)
+    # evaluation: the caption examples of the source; a task needing a target finds none
+    (ev,) = ip.make_eval_batches(_config(tmp_path, {}, batch=8), tokenizer, "cap", tasks=("caption", "guesser"))
+    assert ev["valid"].tolist() == [True] * 6 + [False] * 2 and ev["record_index"][:6].tolist() == list(range(6))
+    assert [tokenizer.decode(t) for t in ev["dec_targets"][:6]] == captions
+    with pytest.raises(ValueError, match=r"no eval examples for tasks \['guesser'\]"):
+        ip.make_eval_batches(_config(tmp_path, {}, batch=8), tokenizer, "cap", tasks=("guesser",))
+
+
+def test_region_targets_of_a_record_without_a_target(tokenizer):
+    c = _config(".", {}, tasks={"caption": 1.0, "detection": 1.0})
+    c.model.resnet_stages, c.model.region_heads = 2, True
+    rng = np.random.default_rng(0)
+    labeled = ip.expand_record(_record(), tokenizer, c, rng)
+    exs = ip.expand_record(_record(**UNLABELED), tokenizer, c, rng)
+    assert _tasks_of(exs) == ["caption", "detection"]
+    for ex, want in zip(exs, labeled, strict=True):  # the objects' targets as the labeled record's, no pointer
+        assert int(ex["target_cell"]) == -1
+        for k in ip.REGION_KEYS:
+            np.testing.assert_array_equal(ex[k], want[k], err_msg=k)
+    with pytest.raises(rec_lib.InvalidRecordError, match="no target and no boxes"):
+        ip.expand_record(_record(**UNLABELED, boxes=[], labels=[]), tokenizer, c, rng)
 
 # -- length buckets ------------------------------------------------------------------------------
 ENC_SIZES, DEC_SIZES = (32, 48, 64, 96), (4, 8)

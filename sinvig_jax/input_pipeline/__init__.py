@@ -12,7 +12,10 @@ One dialogue record becomes task examples (prompt formats live in `sinvig_jax.pr
 | stop           | request + turns[:k]: k = T ('yes') or k < T ('no')| 'yes' / 'no'         |
 
 Bins come from `tokenizer.box_to_bins` with the ORIGINAL image size. Records without turns give no
-questioner / oracle_answer / stop-'no' examples; unlabeled records (target -1) are not training data.
+questioner / oracle_answer / stop-'no' examples; unlabeled records (target -1: captioning or detection
+data, a self-play pool) give only the tasks that need no target, caption (given a caption) and detection
+(given labeled boxes; so a pool with labels trains detection where it is enabled), with target_box zeros,
+and are skipped as unlabeled where none of those is enabled (`_examples`).
 
 Task weights (`config.data.tasks`, {task: weight}) are RELATIVE SAMPLING WEIGHTS: every visit of a
 record in training yields ONE example whose task is drawn with probability proportional to its
@@ -47,7 +50,8 @@ Batch dict (numpy; leading dim B = per-process batch, or the eval batch):
   task_id       int32   [B]           index into TASKS (prompts.Task order)
   turn          int32   [B]           k: Q/A turns in the context (guesser: T; oracle_request,
                                       caption: 0)
-  target_box    float32 [B, 4]        target box, pixel xyxy of the ORIGINAL image
+  target_box    float32 [B, 4]        target box, pixel xyxy of the ORIGINAL image (zeros
+                                      where the record has no target)
   image_size    int32   [B, 2]        original (width, height): bins_to_box(bins, *image_size)
   source_id     int32   [B]           index into the enabled mixture sources (sorted by name)
   record_index  int32   [B]           index of the record in its file
