@@ -18,7 +18,7 @@ from data_pipelines import tfds_records as tr
 from sinvig_jax import input_pipeline as ip
 from sinvig_jax.input_pipeline import _sources
 from sinvig_jax.prompts import Task
-from sinvig_jax.tokenizer import Tokenizer
+from sinvig_jax.tokenizer import EOS_ID, Tokenizer
 from tests.conftest import tiny_train_config
 
 FIELDS = ("image", "width", "height", "image_id", "labels", "target", "request", "turns", "caption", "source", "meta")
@@ -241,6 +241,29 @@ def test_coco_captions_adapter_gives_caption_records(catalog_dir):
     assert r.meta["captions"] == ["a green square", "green"] and r.source == "coco_captions/2014"
     np.testing.assert_allclose(r.boxes, [[0, 0, 30, 15]], atol=1e-5)
 
+
+
+def test_coco_captions_source_trains_captions(catalog_dir, tiny_world):
+    # the tabletop config's pipeline (every task on, region and relation heads, length buckets) on the
+    # captions alone: its one record gives caption examples, with no target
+    c = tiny_train_config(tiny_world)
+    c.data.mixture, c.data.source_tasks, c.data.tfds_data_dir = {"tfds:coco_captions:val": 1.0}, {}, catalog_dir
+    c.model.region_heads = c.model.relation_head = True
+    tok = Tokenizer.load(tiny_world["tokenizer"])
+    it = ip.make_train_iterator(c, tok, process_index=0, process_count=1)
+    want = [*tok.encode("a green square"), EOS_ID]
+    for batch in (next(it), next(it)):
+        assert (batch["task_id"] == ip.TASK_IDS[Task.CAPTION]).all() and not batch["target_box"].any()
+        assert (batch["target_cell"] == -1).all() and (batch["region_bins"][:, :, 0] >= 0).sum(1).tolist() == [1] * 8
+        for row, mask in zip(batch["dec_targets"], batch["dec_mask"], strict=True):
+            assert row[: int(mask.sum())].tolist() == want
+    assert it.counters["unlabeled"] == it.counters["invalid"] == 0
+    (ev,) = ip.make_eval_batches(c, tok, "tfds:coco_captions:val", tasks=("caption", "guesser"), batch_size=2)
+    assert ev["valid"].tolist() == [True, False] and int(ev["task_id"][0]) == ip.TASK_IDS[Task.CAPTION]
+    # with the dialogue tasks alone, the source has nothing to give: an error naming it
+    c.data.source_tasks = {"tfds:coco_captions:val": {"guesser": 1.0, "questioner": 1.0}}
+    with pytest.raises(ip.NoValidRecordError, match=r"'tfds:coco_captions:val' .* skipped, the last as unlabeled"):
+        next(ip.make_train_iterator(c, tok, process_index=0, process_count=1))
 
 def test_clear_errors_for_unknown_names_splits_and_dirs(prepared, catalog_dir, tmp_path):
     d = prepared["data_dir"]
