@@ -481,8 +481,11 @@ def test_region_targets_of_a_record_without_a_target(tokenizer):
         assert int(ex["target_cell"]) == -1
         for k in ip.REGION_KEYS:
             np.testing.assert_array_equal(ex[k], want[k], err_msg=k)
-    with pytest.raises(rec_lib.InvalidRecordError, match="no target and no boxes"):
-        ip.expand_record(_record(**UNLABELED, boxes=[], labels=[]), tokenizer, c, rng)
+    # a caption alone (no boxes: COCO captions): its caption, with empty region targets
+    c.model.relation_head = True
+    (ex,) = ip.expand_record(_record(**UNLABELED, boxes=[], labels=[]), tokenizer, c, rng)
+    assert _tasks_of([ex]) == ["caption"] and int(ex["target_cell"]) == -1
+    assert not ex["region_words"].any() and (ex["region_bins"] == -1).all() and (ex["region_cands"] == -1).all()
 
 # -- length buckets ------------------------------------------------------------------------------
 ENC_SIZES, DEC_SIZES = (32, 48, 64, 96), (4, 8)

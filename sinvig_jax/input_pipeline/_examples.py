@@ -12,7 +12,6 @@ no part of that task (`config.data.source_tasks` keeps a source off detection).
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -137,13 +136,8 @@ def _make_example(record: rec_lib.Record, task: Task, k: int, image: np.ndarray,
 
 def _regions(examples: list[dict[str, np.ndarray]], record: rec_lib.Record, tok: tk.Tokenizer,
              config) -> list[dict[str, np.ndarray]]:
-    """`_with_regions` for a record with or without a target. `region_targets` reads the target's cell,
-    which no TARGET_FREE task uses (their target_cell is -1): box 0 stands in for a missing target."""
-    if record.target < 0 and examples and config.model.get("region_heads", False):
-        if not len(record.boxes):
-            raise rec_lib.InvalidRecordError(f"record {record.name}: no target and no boxes, which "
-                                             "model.region_heads needs (region targets of an empty image)")
-        record = dataclasses.replace(record, target=0)
+    """`_with_regions` for a record with or without a target (`region_targets` gives target_cell -1
+    without one, as every TARGET_FREE task's example has)."""
     return _with_regions(examples, record, tok, config)
 
 

@@ -105,7 +105,7 @@ def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
       region_words  int32 [grid*grid, max_words]  word pieces of the object whose box centre falls
                                                   in the cell (0 = none / padding)
       region_bins   int32 [grid*grid, 4]          that object's location bins x0 y0 x1 y1 (-1 = no object)
-      target_cell   int32 []                      the cell of the target's box centre
+      target_cell   int32 []                      the cell of the target's box centre (-1: no target)
       region_cands  int32 [grid*grid]             all -1 here; `_with_regions` sets each example's
                                                   `candidate_cells` by its task and dialogue prefix
 
@@ -127,7 +127,8 @@ def region_targets(record: rec_lib.Record, tok: tk.Tokenizer, grid: int,
         d = descriptions[owner[cell]]
         ids = tok.encode(d)[:max_words] if d.strip() else []
         words[cell, : len(ids)] = ids
-    return {"region_words": words, "region_bins": bins, "target_cell": np.int32(_cell(record.target_box, record, grid)),
+    target = _cell(record.target_box, record, grid) if record.target >= 0 else -1
+    return {"region_words": words, "region_bins": bins, "target_cell": np.int32(target),
             "region_cands": np.full(n, -1, np.int32)}
 
 
