@@ -11,7 +11,10 @@ step, and their timed steps interleave (arm 1, arm 2, ..., arm 1, ...), so a mac
 MFU = (model FLOPs per step from XLA's cost analysis of the compiled train step, per device times the
 arm's devices) / step time, divided by
 the peak measured in the same run: the best of several f32 matmuls (n x n @ n x n, jitted, timed after
-warm-up; FLOPs = 2 n^3) on the same devices. Synthetic batches of the config's shapes (no input pipeline).
+warm-up; FLOPs = 2 n^3) on the same devices. "MFU at base's FLOPs" counts every arm's step at the first
+arm's FLOPs per example (an implementation choice such as model.conv_impl changes what XLA counts, not the
+model's arithmetic), so arms of one model compare on the same work. Synthetic batches of the config's
+shapes (no input pipeline).
 """
 
 from __future__ import annotations
@@ -156,16 +159,19 @@ def main(argv=None) -> int:
             arm["times"].append(time.perf_counter() - t)
     peak, n = matmul_peak()
     print("| arm | device | batch | enc / dec | step ms (median) | examples/s | compile s | GFLOP/example | "
-          "achieved GFLOP/s | f32 matmul peak GFLOP/s | MFU | first loss |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "achieved GFLOP/s | f32 matmul peak GFLOP/s | MFU | MFU at base's FLOPs | first loss |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    base = next(iter(built.values()))
+    base_per_example = base["flops"] / base["batch"]["image"].shape[0]
     for name, arm in built.items():
         step_s = float(np.median(arm["times"]))
         achieved = arm["flops"] / step_s
         bs = arm["batch"]["image"].shape[0]
         print(f"| {name} | {jax.devices()[0].device_kind} x{arm['devices']} | {bs} | "
               f"{arm['batch']['enc_tokens'].shape[1]} / {arm['batch']['dec_inputs'].shape[1]} | "
-              f"{step_s * 1e3:.1f} | {bs / step_s:.0f} | {arm['compile_s']:.1f} | {arm['flops'] / bs / 1e9:.3f} | "
-              f"{achieved / 1e9:.1f} | {peak / 1e9:.1f} (n={n}) | {100 * achieved / peak:.1f}% | {arm['loss']:.6f} |")
+              f"{step_s * 1e3:.1f} | {bs / step_s:.1f} | {arm['compile_s']:.1f} | {arm['flops'] / bs / 1e9:.3f} | "
+              f"{achieved / 1e9:.1f} | {peak / 1e9:.1f} (n={n}) | {100 * achieved / peak:.1f}% | "
+              f"{100 * base_per_example * bs / step_s / peak:.1f}% | {arm['loss']:.6f} |")
     print(f"config {a.config}; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}")
     print("FLOPs from XLA's cost analysis of the compiled step (fwd+bwd); the peak is the "
           "best jitted f32 n x n matmul of this run; first loss = the warm-up step's")
