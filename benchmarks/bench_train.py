@@ -2,6 +2,7 @@
 
   python -m benchmarks.bench_train --config configs/tabletop_tiny.py [--batch 32] [--steps 20]
   python -m benchmarks.bench_train --enc_len 48 --dec_len 8 --vs "train.region_cells=0" --vs "model.dropout=0.0"
+  python -m benchmarks.bench_train --config configs/ofa_tiny.py --vs "model.conv_impl=lax" --steps 200 --curve 20
 
 --vs adds arms (space-separated config overrides on top of the command line's, and XLA options for that
 arm's compile alone as xla.xla_NAME=VALUE, e.g. --vs "xla.xla_cpu_use_onednn=true"): each compiles its own
@@ -9,12 +10,15 @@ step, and their timed steps interleave (arm 1, arm 2, ..., arm 1, ...), so a mac
 (a shared VM) slows every arm alike; the table then compares like with like.
 
 MFU = (model FLOPs per step from XLA's cost analysis of the compiled train step, per device times the
-arm's devices) / step time, divided by
-the peak measured in the same run: the best of several f32 matmuls (n x n @ n x n, jitted, timed after
-warm-up; FLOPs = 2 n^3) on the same devices. "MFU at base's FLOPs" counts every arm's step at the first
-arm's FLOPs per example (an implementation choice such as model.conv_impl changes what XLA counts, not the
+arm's devices) / step time, divided by the peak measured in the same run: after each round of steps
+(every arm's), the best of f32 matmuls (n x n @ n x n, n = 1024 and 2048, jitted, timed after warm-up;
+FLOPs = 2 n^3) on the same devices, and of those per-round peaks the median (a machine whose speed
+drifts moves the peak with the steps). "MFU at base's FLOPs" counts every arm's step at the first arm's
+FLOPs per example (an implementation choice such as model.conv_impl changes what XLA counts, not the
 model's arithmetic), so arms of one model compare on the same work. Synthetic batches of the config's
-shapes (no input pipeline).
+shapes (no input pipeline). `--curve EVERY` trains each arm on a new synthetic batch every step (batch i
+the same for every arm) and prints the arms' losses side by side: whether an implementation choice keeps
+the training curve.
 """
 
 from __future__ import annotations
@@ -37,12 +41,20 @@ from sinvig_jax.models import build_model
 from sinvig_jax.models.encdec import fill_shape_only_markers
 
 
+@functools.cache
+def _square_matmul(n: int, dtype=jnp.float32):
+    """(compiled x @ x, an n x n operand), compiled once per size."""
+    a = jnp.ones((n, n), dtype)
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    return f, a
+
+
 def matmul_peak(dtype=jnp.float32, sizes=(512, 1024, 2048), reps=10) -> tuple[float, int]:
+    """(the best FLOP/s of `reps` n x n @ n x n over `sizes`, its n)."""
     best, best_n = 0.0, 0
     for n in sizes:
-        a = jnp.ones((n, n), dtype)
-        f = jax.jit(lambda x: x @ x)
-        f(a).block_until_ready()
+        f, a = _square_matmul(n, dtype)
         t = time.perf_counter()
         for _ in range(reps):
             out = f(a)
@@ -111,7 +123,8 @@ def build_arm(config, bs: int, enc_len: int, dec_len: int, compiler_options: dic
     state, metrics = compiled(state, batch, hp)  # warm-up
     jax.block_until_ready(metrics["loss"])
     return {"step": compiled, "state": state, "batch": batch, "compile_s": compile_s, "devices": mesh.size, "hp": hp,
-            "flops": float(cost.get("flops", float("nan"))) * mesh.size, "times": [], "loss": float(metrics["loss"])}
+            "flops": float(cost.get("flops", float("nan"))) * mesh.size, "times": [], "loss": float(metrics["loss"]),
+            "losses": [], "model": m, "bsharding": bsharding}
 
 
 def xla_option(kv: str) -> tuple[str, bool | int | str]:
@@ -135,6 +148,10 @@ def main(argv=None) -> int:
     p.add_argument("--dec_len", type=int, default=None, help="decoder width; default model.max_dec_len")
     p.add_argument("--vs", action="append", default=[], metavar="OVERRIDES",
                    help="another arm: 'k=v k2=v2' config overrides (repeatable); steps interleave across arms")
+    p.add_argument("--curve", type=int, default=0, metavar="EVERY",
+                   help="a training curve instead of one batch: step i trains on synthetic batch i (the same for "
+                        "every arm); prints each arm's loss every EVERY steps and its largest difference from the "
+                        "first arm's over all --steps")
     rest, overrides = config_lib.split_config_args(argv)
     a = p.parse_args(rest)
     arms = {"base" + (" " + " ".join(o.removeprefix("--config.") for o in overrides) if overrides else ""): overrides}
@@ -151,13 +168,20 @@ def main(argv=None) -> int:
         if not (0 < enc_len <= m.max_enc_text_len and 0 < dec_len <= m.max_dec_len):
             p.error(f"--enc_len / --dec_len must be in [1, {m.max_enc_text_len}] / [1, {m.max_dec_len}]")
         built[name] = build_arm(config, bs, enc_len, dec_len, xla_options.get(name))
-    for _ in range(a.steps):
+    peaks = []
+    for i in range(a.steps):
         for arm in built.values():
+            batch = arm["batch"]
+            if a.curve:  # batch i of the curve, for every arm alike (outside the timed step)
+                shape = (batch["image"].shape[0], batch["enc_tokens"].shape[1], batch["dec_inputs"].shape[1])
+                batch = jax.device_put(synthetic_batch(arm["model"], *shape, seed=i + 1), arm["bsharding"])
             t = time.perf_counter()
-            arm["state"], metrics = arm["step"](arm["state"], arm["batch"], arm["hp"])
+            arm["state"], metrics = arm["step"](arm["state"], batch, arm["hp"])
             jax.block_until_ready(metrics["loss"])
             arm["times"].append(time.perf_counter() - t)
-    peak, n = matmul_peak()
+            arm["losses"].append(float(metrics["loss"]))
+        peaks.append(matmul_peak(sizes=(1024, 2048), reps=3))  # the peak of this round, beside its steps
+    peak, n = sorted(peaks)[len(peaks) // 2]  # the median round's
     print("| arm | device | batch | enc / dec | step ms (median) | examples/s | compile s | GFLOP/example | "
           "achieved GFLOP/s | f32 matmul peak GFLOP/s | MFU | MFU at base's FLOPs | first loss |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -173,8 +197,18 @@ def main(argv=None) -> int:
               f"{achieved / 1e9:.1f} | {peak / 1e9:.1f} (n={n}) | {100 * achieved / peak:.1f}% | "
               f"{100 * base_per_example * bs / step_s / peak:.1f}% | {arm['loss']:.6f} |")
     print(f"config {a.config}; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}")
-    print("FLOPs from XLA's cost analysis of the compiled step (fwd+bwd); the peak is the "
-          "best jitted f32 n x n matmul of this run; first loss = the warm-up step's")
+    print("FLOPs from XLA's cost analysis of the compiled step (fwd+bwd); the peak is the median over the "
+          "rounds of steps of each round's best jitted f32 n x n matmul (measured after the round; rounds' "
+          f"best {max(peaks)[0] / 1e9:.1f}, worst {min(peaks)[0] / 1e9:.1f} GFLOP/s); first loss = the warm-up step's")
+    if a.curve:
+        ref = np.asarray(base["losses"])
+        print("\n| step | " + " | ".join(built) + " |\n|---|" + "---|" * len(built))
+        for i in list(range(0, a.steps, a.curve)) + ([a.steps - 1] if (a.steps - 1) % a.curve else []):
+            print(f"| {i + 1} | " + " | ".join(f"{arm['losses'][i]:.6f}" for arm in built.values()) + " |")
+        for name, arm in built.items():
+            diff = np.abs(np.asarray(arm["losses"]) - ref)
+            print(f"{name}: largest |loss - first arm's| over {a.steps} steps {diff.max():.2e} "
+                  f"(relative {(diff / np.abs(ref)).max():.2e}), at step {int(diff.argmax()) + 1}")
     return 0
 
 

@@ -29,6 +29,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.model.rel_pos_bias = True
     c.model.normformer = True
     c.model.dtype = "float32"
+    # The ResNet's convolutions as dots: the same parameters and arithmetic, ~1.6x faster a train step on
+    # XLA:CPU at this shape (bench_train --vs "model.conv_impl=lax"); XLA's own convolution elsewhere.
+    c.model.conv_impl = "dot"
 
     c.tokenizer.path = "data/records/tokenizer.model"
     c.tokenizer.vocab_size = c.model.vocab_size

@@ -95,51 +95,11 @@ def test_unknown_conv_impl_is_named():
         ResNet(10, 8, 1, conv_impl="fft").init(jax.random.key(0), x)
 
 
-@pytest.mark.parametrize("norm", ["batch", "group"])
-def test_fused_norms_are_flax_norms(norm):
-    """model.fused_norms: BatchNorm (training, running statistics included) and GroupNorm with the closed-form
-    backward give the same variables, the same forward bit for bit, and gradients to float rounding."""
-    x = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (2, 16, 16, 3)), jnp.float32)
-    nets = [ResNet(10, 8, 2, norm=norm, fused_norms=fused) for fused in (False, True)]
-    v = [jax.jit(n.init)(jax.random.key(0), x) for n in nets]
-    assert jax.tree.structure(v[0]) == jax.tree.structure(v[1])
-
-    def run(net, variables):
-        def loss(params):
-            out, stats = net.apply({**variables, "params": params}, x, train=True, mutable=["batch_stats"])
-            return (out ** 2).mean(), (out, stats)
-
-        return jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"])
-
-    (l0, (o0, s0)), g0 = run(nets[0], v[0])
-    (l1, (o1, s1)), g1 = run(nets[1], v[1])
-    np.testing.assert_array_equal(o0, o1)
-    assert float(l0) == float(l1)
-    for a, b in zip(jax.tree.leaves((g0, s0)), jax.tree.leaves((g1, s1)), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 * max(1.0, float(jnp.abs(a).max())))
-    if norm == "batch":  # the running statistics moved
-        assert float(jnp.abs(s1["batch_stats"]["stem_norm"]["mean"]).max()) > 0
-
-
-def test_fused_layer_norm_is_nn_layer_norm():
-    from sinvig_jax.models.layers import layer_norm
-
-    h = jnp.asarray(np.random.default_rng(1).standard_normal((2, 7, 32)) * 3 + 1, jnp.float32)
-    plain, fused = (layer_norm("ln", jnp.float32, jnp.float32, f) for f in (False, True))
-    v = plain.init(jax.random.key(0), h)
-    assert jax.tree.structure(fused.init(jax.random.key(0), h)) == jax.tree.structure(v)
-    v = jax.tree.map(lambda t: t + jnp.linspace(-0.5, 0.5, t.size).reshape(t.shape), v)
-    np.testing.assert_array_equal(fused.apply(v, h), plain.apply(v, h))
-    grads = [jax.grad(lambda v, h, m=m: jnp.sin(m.apply(v, h)).sum(), argnums=(0, 1))(v, h) for m in (plain, fused)]
-    for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1]), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-
-
 @pytest.mark.slow  # two encoder-decoders compiled with their gradients: ~25 s on 2 shared cores
 def test_model_fast_paths_keep_the_model():
-    """The whole encoder-decoder (BatchNorm ResNet, NormFormer) with model.conv_impl='dot'
-    and model.fused_norms: one parameter tree with the same initial values, the same training loss and
-    logits to float rounding, gradients and updated BatchNorm statistics likewise."""
+    """The whole encoder-decoder (BatchNorm ResNet, NormFormer) with model.conv_impl='dot': one parameter
+    tree with the same initial values, the same training loss and logits to float rounding, gradients and
+    updated BatchNorm statistics likewise."""
     from sinvig_jax.models import build_model, get_model_config, init_variables
 
     def config(**kw):
@@ -152,7 +112,7 @@ def test_model_fast_paths_keep_the_model():
     rng = np.random.default_rng(0)
     batch = (jnp.asarray(rng.uniform(-1, 1, (2, 16, 16, 3)), jnp.float32),
              jnp.asarray(rng.integers(4, 64, (2, 8)), jnp.int32), jnp.asarray(rng.integers(4, 64, (2, 6)), jnp.int32))
-    models = [build_model(config()), build_model(config(conv_impl="dot", fused_norms=True))]
+    models = [build_model(config()), build_model(config(conv_impl="dot"))]
     v = [jax.jit(lambda r, m=m: init_variables(m, r))(jax.random.key(0)) for m in models]
     assert jax.tree.structure(v[0]) == jax.tree.structure(v[1])
     for a, b in zip(jax.tree.leaves(v[0]), jax.tree.leaves(v[1]), strict=True):

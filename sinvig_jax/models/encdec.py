@@ -114,14 +114,14 @@ class Encoder(nn.Module):
         img = nn.Dense(d, dtype=dtype, param_dtype=param_dtype, name="image_proj")(
             feats.astype(dtype))
         img = img + (row[:h, None, :] + col[None, :w, :] + type_embed[1]).astype(dtype)
-        img = layer_norm("image_ln", dtype, param_dtype, c.get("fused_norms", False))(img.reshape(b, h * w, d))
+        img = layer_norm("image_ln", dtype, param_dtype)(img.reshape(b, h * w, d))
         embeds = self.shared_embed(tokens)
         txt = embeds + (text_pos[: tokens.shape[1]] + type_embed[0]).astype(dtype)
         if c.get("reply_embed", False):  # each utterance's tokens also carry what the next one says
             near = reply_means(embeds, tokens, c.turn_markers)
             txt = txt + nn.Dense(d, use_bias=False, dtype=dtype, param_dtype=param_dtype,
                                  kernel_init=nn.initializers.zeros, name="reply_proj")(near)
-        txt = layer_norm("text_ln", dtype, param_dtype, c.get("fused_norms", False))(txt)
+        txt = layer_norm("text_ln", dtype, param_dtype)(txt)
 
         x = jnp.concatenate([img, txt], axis=1)
         mask = jnp.concatenate([jnp.ones((b, h * w), bool), tokens != PAD_ID], axis=1)
@@ -131,7 +131,7 @@ class Encoder(nn.Module):
         run = _layer_stack(EncoderLayer, c, c.enc_layers, 1, 3, deterministic=not train,
                            image_grid=grid)
         x = run(x, mask[:, None, None, :], rel_index)
-        out = layer_norm("final_ln", dtype, param_dtype, c.get("fused_norms", False))(x)
+        out = layer_norm("final_ln", dtype, param_dtype)(x)
         return out, mask
 
 
@@ -263,7 +263,7 @@ class Decoder(nn.Module):
         else:
             pos = pos_table[None, :t]
         x = self.shared_embed(dec_inputs) + pos.astype(dtype)
-        x = layer_norm("embed_ln", dtype, param_dtype, c.get("fused_norms", False))(x)
+        x = layer_norm("embed_ln", dtype, param_dtype)(x)
         x = nn.Dropout(c.dropout)(x, deterministic=not train)
         rel_index = None
         if c.get("rel_pos_bias", False):
@@ -274,7 +274,7 @@ class Decoder(nn.Module):
         run = _layer_stack(DecoderLayer, c, c.dec_layers, 2, 5, deterministic=not train,
                            decode=decode)
         x = run(x, enc_out, enc_mask[:, None, None, :], position, rel_index)
-        return layer_norm("final_ln", dtype, param_dtype, c.get("fused_norms", False))(x)
+        return layer_norm("final_ln", dtype, param_dtype)(x)
 
 
 def smooth_bin_embedding_init(base_init, bin_offset: int = BIN_OFFSET, num_bins: int = NUM_BINS, num_freqs: int = 16):
@@ -316,7 +316,7 @@ class EncoderDecoder(nn.Module):
         self.resnet = ResNet(depth=c.resnet_depth, width=c.resnet_width,
                              num_stages=c.resnet_stages, norm=c.norm, groups=c.get("norm_groups", 32),
                              stem=c.get("resnet_stem", "conv"), conv_impl=c.get("conv_impl", "lax"),
-                             fused_norms=c.get("fused_norms", False), dtype=dtype, param_dtype=param_dtype)
+                             dtype=dtype, param_dtype=param_dtype)
         init = nn.initializers.normal(c.d_model**-0.5)
         if c.get("smooth_bin_init", False):
             init = smooth_bin_embedding_init(init)

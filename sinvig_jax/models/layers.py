@@ -38,7 +38,6 @@ Every per-layer cache array has the batch as leading axis (so beam search can ti
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import Any
 
@@ -208,7 +207,6 @@ class FeedForward(nn.Module):
     ffn_dim: int
     normformer: bool = False
     activation: str = "gelu"
-    fused_norms: bool = False  # `layer_norm(fused=...)`
     out_init: Any = dense_init
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
@@ -221,81 +219,12 @@ class FeedForward(nn.Module):
             raise ValueError(f"model.ffn_activation {self.activation!r}: expected one of {tuple(FFN_ACTIVATIONS)}")
         h = FFN_ACTIVATIONS[self.activation](h)
         if self.normformer:
-            h = layer_norm("hidden_ln", self.dtype, self.param_dtype, self.fused_norms)(h)
+            h = layer_norm("hidden_ln", self.dtype, self.param_dtype)(h)
         return nn.Dense(x.shape[-1], kernel_init=self.out_init, dtype=self.dtype,
                         param_dtype=self.param_dtype, name="wo")(h)
 
 
-def moments(x: jnp.ndarray, axes: tuple[int, ...]) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """flax's statistics (use_fast_variance): mean and max(0, E[x^2] - mean^2) over `axes`, kept as size 1."""
-    mean = x.mean(axes, keepdims=True)
-    return mean, jnp.maximum(0.0, jnp.square(x).mean(axes, keepdims=True) - jnp.square(mean))
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
-def normalize(x: jnp.ndarray, scale: jnp.ndarray, bias: jnp.ndarray, axes: tuple[int, ...], eps: float
-              ) -> jnp.ndarray:
-    """(x - mean) * (rsqrt(var + eps) * scale) + bias with the statistics over `axes` of x: flax's LayerNorm
-    / GroupNorm / BatchNorm (training) arithmetic, in its order (`scale` and `bias` broadcast to x's rank).
-    The backward pass is the closed form, dx = rstd * (g - mean(g) - xhat * mean(g * xhat)) with
-    g = dy * scale, from the saved input and statistics: two reductions and one elementwise pass where
-    autodiff of the forward takes several (`model.fused_norms`)."""
-    mean, var = moments(x, axes)
-    return (x - mean) * (jax.lax.rsqrt(var + eps) * scale) + bias
-
-
-def _normalize_fwd(x, scale, bias, axes, eps):
-    mean, var = moments(x, axes)
-    rstd = jax.lax.rsqrt(var + eps)
-    return (x - mean) * (rstd * scale) + bias, (x, mean, rstd, scale)
-
-
-def _normalize_bwd(axes, eps, res, dy):
-    x, mean, rstd, scale = res
-    xhat = (x - mean) * rstd
-    g = dy * scale
-    dx = rstd * (g - g.mean(axes, keepdims=True) - xhat * (g * xhat).mean(axes, keepdims=True))
-    param_axes = tuple(i for i in range(dy.ndim) if scale.shape[i] == 1)  # where scale and bias broadcast
-    return (dx, (dy * xhat).sum(param_axes, keepdims=True).astype(scale.dtype),
-            dy.sum(param_axes, keepdims=True).astype(scale.dtype))
-
-
-normalize.defvjp(_normalize_fwd, _normalize_bwd)
-
-
-def normalize_params(module: nn.Module, x: jnp.ndarray, axes: tuple[int, ...], eps: float, dtype: Any,
-                     param_dtype: Any, scale_init: Any = nn.initializers.ones, groups: int = 1) -> jnp.ndarray:
-    """`normalize` over `axes` of x with the calling module's 'scale' and 'bias' [C] (C = x's last axis;
-    flax's parameters, inits and dtypes), statistics in float32; `groups` > 1 splits the channels into
-    groups whose statistics are separate (GroupNorm: `axes` then index x reshaped to [..., groups, C / groups])."""
-    c = x.shape[-1]
-    scale = module.param("scale", scale_init, (c,), param_dtype)
-    bias = module.param("bias", nn.initializers.zeros, (c,), param_dtype)
-    x32 = x.astype(jnp.promote_types(x.dtype, jnp.float32))
-    shape = x.shape[:-1] + ((groups, c // groups) if groups > 1 else (c,))
-    bshape = (1,) * (len(shape) - (2 if groups > 1 else 1)) + shape[len(x.shape) - 1:]
-    y = normalize(x32.reshape(shape), scale.astype(x32.dtype).reshape(bshape), bias.astype(x32.dtype).reshape(bshape),
-                  axes, eps)
-    return y.reshape(x.shape).astype(dtype or x.dtype)
-
-
-class LayerNorm(nn.Module):
-    """nn.LayerNorm (over the last axis, fast variance) with `normalize`'s closed-form backward: the same
-    parameters ('scale', 'bias'), the same values, gradients to float rounding."""
-
-    epsilon: float = 1e-5
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-
-    @nn.compact
-    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
-        return normalize_params(self, x, (x.ndim - 1,), self.epsilon, self.dtype, self.param_dtype)
-
-
-def layer_norm(name: str, dtype: Any, param_dtype: Any, fused: bool = False) -> nn.Module:
-    """The transformer's LayerNorm: nn.LayerNorm, or `LayerNorm` (its closed-form backward) if `fused`."""
-    if fused:
-        return LayerNorm(epsilon=1e-5, dtype=dtype, param_dtype=param_dtype, name=name)
+def layer_norm(name: str, dtype: Any, param_dtype: Any) -> nn.LayerNorm:
     return nn.LayerNorm(epsilon=1e-5, dtype=dtype, param_dtype=param_dtype, name=name)
 
 
@@ -334,10 +263,10 @@ class _Block(nn.Module):
                       bias: jnp.ndarray | None = None, **attn_kw: Any) -> jnp.ndarray:
         """x + drop_path(dropout([post-LN](attention(LN(x), kv)))); kv None = self-attention."""
         dtype, param_dtype = self._dtypes()
-        h = layer_norm(f"{name}_ln", dtype, param_dtype, self.config.get("fused_norms", False))(x)
+        h = layer_norm(f"{name}_ln", dtype, param_dtype)(x)
         h = self.attention(name, **attn_kw)(h, kv, mask, cache_index, bias)
         if self.config.normformer:
-            h = layer_norm(f"{name}_post_ln", dtype, param_dtype, self.config.get("fused_norms", False))(h)
+            h = layer_norm(f"{name}_post_ln", dtype, param_dtype)(h)
         return self.residual(x, h, rate)
 
     def rel_pos_bias(self, index: jnp.ndarray | None, image_grid: int = 0
@@ -361,10 +290,9 @@ class _Block(nn.Module):
     def ffn_sublayer(self, x: jnp.ndarray, rate: Any) -> jnp.ndarray:
         c = self.config
         dtype, param_dtype = self._dtypes()
-        h = layer_norm("ffn_ln", dtype, param_dtype, c.get("fused_norms", False))(x)
+        h = layer_norm("ffn_ln", dtype, param_dtype)(x)
         h = FeedForward(c.ffn_dim, normformer=c.normformer, activation=c.get("ffn_activation", "gelu"),
-                        fused_norms=c.get("fused_norms", False), out_init=self._out_init(), dtype=dtype,
-                        param_dtype=param_dtype, name="ffn")(h)
+                        out_init=self._out_init(), dtype=dtype, param_dtype=param_dtype, name="ffn")(h)
         return self.residual(x, h, rate)
 
 

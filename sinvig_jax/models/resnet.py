@@ -27,8 +27,6 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from sinvig_jax.models.layers import moments, normalize_params
-
 # depth -> (block type, blocks per stage)
 RESNET_SPECS: dict[int, tuple[str, tuple[int, ...]]] = {
     10: ("basic", (1, 1, 1, 1)),  # one block per stage: small CPU models
@@ -66,49 +64,13 @@ def resnet_stride(num_stages: int) -> int:
     return 4 * 2 ** (num_stages - 1)
 
 
-class FusedNorm(nn.Module):
-    """nn.GroupNorm / nn.BatchNorm (training: batch statistics) with layers.normalize's closed-form
-    backward (`model.fused_norms`): the same variables ('scale', 'bias'; BatchNorm's running 'mean' and
-    'var' in `batch_stats`, momentum 0.9), values, and gradients to float rounding."""
-
-    kind: str  # 'group' | 'batch'
-    groups: int = 1
-    momentum: float = 0.9
-    epsilon: float = 1e-5
-    zero_init: bool = False
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-
-    @nn.compact
-    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
-        scale_init = nn.initializers.zeros if self.zero_init else nn.initializers.ones
-        if self.kind == "group":  # statistics per example and group: over H, W and the group's channels
-            axes = (*range(1, x.ndim - 1), x.ndim)
-            return normalize_params(self, x, axes, self.epsilon, self.dtype, self.param_dtype, scale_init,
-                                    groups=self.groups)
-        c = x.shape[-1]
-        ra_mean = self.variable("batch_stats", "mean", lambda s: jnp.zeros(s, jnp.float32), (c,))
-        ra_var = self.variable("batch_stats", "var", lambda s: jnp.ones(s, jnp.float32), (c,))
-        axes = tuple(range(x.ndim - 1))
-        y = normalize_params(self, x, axes, self.epsilon, self.dtype, self.param_dtype, scale_init)
-        if not self.is_initializing():
-            mean, var = jax.lax.stop_gradient(moments(x.astype(jnp.float32), axes))
-            ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean.reshape(c)
-            ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var.reshape(c)
-        return y
-
-
 def norm_layer(kind: str, name: str, x: jnp.ndarray, *, train: bool, dtype: Any,
-               param_dtype: Any, zero_init: bool = False, groups: int = 32, fused: bool = False) -> jnp.ndarray:
+               param_dtype: Any, zero_init: bool = False, groups: int = 32) -> jnp.ndarray:
     """Applies the configured normalisation over the channel (last) axis (call inside a
     compact method: the layer becomes a child `name` of the calling module). GroupNorm uses
     gcd(groups, channels) groups: 32 as in Wu & He at standard widths; at width 16 that is one
-    channel per group (instance norm), hence `groups` for narrow backbones. `fused`: `FusedNorm` for
-    GroupNorm and training BatchNorm (the same variables and values)."""
+    channel per group (instance norm), hence `groups` for narrow backbones."""
     scale_init = nn.initializers.zeros if zero_init else nn.initializers.ones
-    if fused and (kind == "group" or (kind == "batch" and train)):
-        return FusedNorm(kind, math.gcd(groups, x.shape[-1]) if kind == "group" else 1, zero_init=zero_init,
-                         dtype=dtype, param_dtype=param_dtype, name=name)(x)
     if kind == "group":
         groups = math.gcd(groups, x.shape[-1])
         return nn.GroupNorm(num_groups=groups, epsilon=1e-5, scale_init=scale_init, dtype=dtype,
@@ -205,8 +167,8 @@ def _conv_and_norm(block: nn.Module, train: bool):
                           name=name)
 
     def norm(name: str, y: jnp.ndarray, zero_init: bool = False) -> jnp.ndarray:
-        return norm_layer(block.norm, name, y, train=train, dtype=block.dtype, param_dtype=block.param_dtype,
-                          zero_init=zero_init, groups=block.groups, fused=block.fused_norms)
+        return norm_layer(block.norm, name, y, train=train, dtype=block.dtype,
+                          param_dtype=block.param_dtype, zero_init=zero_init, groups=block.groups)
 
     return conv, norm
 
@@ -219,7 +181,6 @@ class BasicBlock(nn.Module):
     norm: str = "group"
     groups: int = 32
     conv_impl: str = "lax"  # one of CONV_IMPLS
-    fused_norms: bool = False  # `norm_layer(fused=...)`
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 
@@ -242,7 +203,6 @@ class BottleneckBlock(nn.Module):
     norm: str = "group"
     groups: int = 32
     conv_impl: str = "lax"  # one of CONV_IMPLS
-    fused_norms: bool = False  # `norm_layer(fused=...)`
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 
@@ -268,7 +228,6 @@ class ResNet(nn.Module):
     groups: int = 32  # GroupNorm groups at most (gcd with the channels)
     stem: str = "conv"  # one of STEMS
     conv_impl: str = "lax"  # one of CONV_IMPLS
-    fused_norms: bool = False  # `norm_layer(fused=...)`
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 
@@ -292,14 +251,13 @@ class ResNet(nn.Module):
         conv = conv_layer(self.conv_impl, self.width, k, s, pad, dtype=self.dtype, param_dtype=self.param_dtype,
                           name="stem_conv")
         x = nn.relu(norm_layer(self.norm, "stem_norm", conv(x), train=train, dtype=self.dtype,
-                               param_dtype=self.param_dtype, groups=self.groups, fused=self.fused_norms))
+                               param_dtype=self.param_dtype, groups=self.groups))
         if self.stem == "conv":
             x = max_pool(x, 3, 2, 1)
         for stage in range(self.num_stages):
             for i in range(counts[stage]):
                 strides = 2 if (stage > 0 and i == 0) else 1
                 x = block_cls(self.width * 2**stage, strides=strides, norm=self.norm,
-                              groups=self.groups, conv_impl=self.conv_impl, fused_norms=self.fused_norms,
-                              dtype=self.dtype,
+                              groups=self.groups, conv_impl=self.conv_impl, dtype=self.dtype,
                               param_dtype=self.param_dtype, name=f"stage{stage + 1}_block{i + 1}")(x, train=train)
         return x

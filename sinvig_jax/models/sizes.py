@@ -57,7 +57,6 @@ def _base() -> ml_collections.ConfigDict:
     c.resnet_stages = 3
     c.resnet_stem = "conv"  # 'conv' (7x7/2 + max pool, as OFA) | 'patch' (4x4/4): models/resnet.py STEMS
     c.conv_impl = "lax"  # ResNet convolutions: 'lax' (XLA's) | 'dot' (one dot each; models/resnet.py CONV_IMPLS)
-    c.fused_norms = False  # LayerNorm / GroupNorm / BatchNorm with a closed-form backward (models/layers.normalize)
     c.norm = "group"  # 'group' | 'batch' | 'frozen_batch' (see module docstring)
     c.norm_groups = 32  # GroupNorm groups at most: gcd(norm_groups, channels) (models/resnet.py)
     c.image_size = 256
