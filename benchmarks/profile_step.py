@@ -103,6 +103,8 @@ def main(argv=None) -> int:
     p.add_argument("--top", type=int, default=15)
     p.add_argument("--depth", type=int, default=3, help="module-path parts per scope (deeper: finer groups)")
     p.add_argument("--per_class", type=int, default=0, help="also the N largest scopes of each op class")
+    p.add_argument("--ops", default="", metavar="SUBSTRING",
+                   help="also the largest single ops whose op_name contains SUBSTRING (e.g. 'stage1_block3')")
     rest, overrides = config_lib.split_config_args(sys.argv[1:] if argv is None else argv)
     a = p.parse_args(rest)
     config = config_lib.config_from_cli(a.config, overrides)
@@ -118,7 +120,7 @@ def main(argv=None) -> int:
         events = json.load(gzip.open(glob.glob(os.path.join(d, "**", "*.json.gz"), recursive=True)[0]))
     events = events["traceEvents"] if isinstance(events, dict) else events
     by_cat, by_scope, unmapped = collections.Counter(), collections.Counter(), collections.Counter()
-    by_cat_scope = collections.Counter()
+    by_cat_scope, by_op = collections.Counter(), collections.Counter()
     for e in events:
         if e.get("ph") != "X":
             continue
@@ -130,6 +132,8 @@ def main(argv=None) -> int:
         by_cat[category(op)] += e.get("dur", 0)
         by_scope[scope(op, a.depth)] += e.get("dur", 0)
         by_cat_scope[category(op), scope(op, a.depth)] += e.get("dur", 0)
+        if a.ops and a.ops in op:
+            by_op[category(op), scope(op, 99)] += e.get("dur", 0)
     per_step = 1e3 * a.steps  # trace durations are in microseconds
     print("| op class | ms / step |\n|---|---|")
     for k in CATEGORIES:
@@ -148,6 +152,10 @@ def main(argv=None) -> int:
             for (_, k), v in sorted(((ck, v) for ck, v in by_cat_scope.items() if ck[0] == c),
                                     key=lambda kv: -kv[1])[:a.per_class]:
                 print(f"| {c}: {k} | {v / per_step:.1f} |")
+    if a.ops:
+        print(f"\n| ops of {a.ops!r} (top {a.top}) | op class | ms / step |\n|---|---|---|")
+        for (c, k), v in by_op.most_common(a.top):
+            print(f"| {k} | {c} | {v / per_step:.1f} |")
     return 0
 
 

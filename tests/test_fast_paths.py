@@ -131,3 +131,31 @@ def test_model_fast_paths_keep_the_model():
     np.testing.assert_allclose(o0, o1, rtol=1e-5, atol=1e-5)
     for a, b in zip(jax.tree.leaves((g0, s0)), jax.tree.leaves((g1, s1)), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 * max(1.0, float(jnp.abs(a).max())))
+
+
+def test_profile_op_names_and_classes():
+    """benchmarks/profile_step.py charges a fusion without an op_name to what it calls, else to its first user,
+    and sorts op_names into the op classes of its table."""
+    from benchmarks.profile_step import category, op_names
+
+    hlo = """
+%fused_computation.1 (p0: f32[2]) -> f32[2] {
+  %p0 = f32[2]{0} parameter(0)
+  ROOT %m = f32[2]{0} multiply(%p0, %p0), metadata={op_name="jit(train_step)/jvp(EncoderDecoder)/encoder/ffn_ln/mul"}
+}
+
+ENTRY %main (a: f32[2]) -> f32[2] {
+  %a = f32[2]{0} parameter(0)
+  %transpose_copy_fusion.3 = f32[2]{0} fusion(%a), kind=kLoop, calls=%fused_computation.9
+  %ynn_fusion.2 = f32[2]{0} fusion(%transpose_copy_fusion.3), kind=kCustom, calls=%fused_computation.1
+  ROOT %d = f32[2]{0} add(%ynn_fusion.2, %a), metadata={op_name="jit(train_step)/add"}
+}
+"""
+    names = op_names(hlo)
+    assert names["ynn_fusion.2"].endswith("ffn_ln/mul")  # from the computation it calls
+    assert names["transpose_copy_fusion.3"] == names["ynn_fusion.2"]  # from its user
+    assert category(names["ynn_fusion.2"]) == "normalisation"
+    assert category(names["d"]) == "optimizer"
+    assert category("jit(train_step)/transpose(jvp(EncoderDecoder))/EncoderDecoder.encode/resnet/stage1_block1/"
+                    "conv2/dot_general") == "convolutions"
+    assert category("jit(train_step)/jvp(EncoderDecoder)/EncoderDecoder.decode/btd,vd->btv/dot_general") == "dots"
