@@ -159,3 +159,31 @@ ENTRY %main (a: f32[2]) -> f32[2] {
     assert category("jit(train_step)/transpose(jvp(EncoderDecoder))/EncoderDecoder.encode/resnet/stage1_block1/"
                     "conv2/dot_general") == "convolutions"
     assert category("jit(train_step)/jvp(EncoderDecoder)/EncoderDecoder.decode/btd,vd->btv/dot_general") == "dots"
+
+
+@pytest.mark.parametrize("k,f", [(12, 5), (5, 12)])
+@pytest.mark.parametrize("barrier", [False, True])
+def test_channel_dot_is_einsum(k, f, barrier):
+    """models/dots.channel_dot: einsum's values and gradients, whichever operand its backward transposes."""
+    from sinvig_jax.models.dots import channel_dot
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal((2, 3, 4, k)), jnp.float32)
+    w = jnp.asarray(rng.standard_normal((k, f)), jnp.float32)
+    t = jnp.asarray(rng.standard_normal((2, 3, 4, f)), jnp.float32)
+
+    def loss(dot):
+        return lambda x, w: (jnp.tanh(dot(x, w)) * t).sum()
+
+    ref = jax.value_and_grad(loss(lambda x, w: jnp.einsum("...k,kf->...f", x, w)), argnums=(0, 1))(x, w)
+    got = jax.value_and_grad(loss(lambda x, w: channel_dot(x, w, barrier)), argnums=(0, 1))(x, w)
+    for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(got), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    # bf16 operands, float32 out (the logits' form): gradients in the operands' dtypes
+    xb, wb = x.astype(jnp.bfloat16), w.astype(jnp.bfloat16)
+    out = channel_dot(xb, wb, barrier, jnp.float32)
+    assert out.dtype == jnp.float32
+    gx, gw = jax.grad(lambda x, w: (channel_dot(x, w, barrier, jnp.float32) * t).sum(), argnums=(0, 1))(xb, wb)
+    assert gx.dtype == jnp.bfloat16 and gw.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(gx, np.float32), np.einsum("bhwf,kf->bhwk", t, np.asarray(wb, np.float32)),
+                               rtol=2e-2, atol=2e-2)

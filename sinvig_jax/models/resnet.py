@@ -27,6 +27,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from sinvig_jax.models.dots import channel_dot
+
 # depth -> (block type, blocks per stage)
 RESNET_SPECS: dict[int, tuple[str, tuple[int, ...]]] = {
     10: ("basic", (1, 1, 1, 1)),  # one block per stage: small CPU models
@@ -124,38 +126,6 @@ def _max_pool_bwd(k, s, p, res, g):
 max_pool.defvjp(_max_pool_fwd, _max_pool_bwd)
 
 
-@jax.custom_vjp
-def _channel_dot(cols: jnp.ndarray, kernel: jnp.ndarray) -> jnp.ndarray:
-    """cols [B, H, W, K] @ kernel [K, F]: what jnp.einsum computes, forward and backward (the same two dots
-    for the gradients, to float rounding), arranged for XLA:CPU:
-    - the incoming gradient is materialised once (an optimization barrier). Without it XLA:CPU fuses the
-      gradient's producer (a BatchNorm's backward, a ReLU mask) twice: into the input-gradient dot's
-      operand and into the transposed copy the kernel-gradient dot reads, which made a ResNet-50
-      stage-1 bottleneck's forward + backward 1.75x slower (342 vs 195 ms, batch 32);
-    - the kernel's gradient contracts over the pixels, so one operand is copied transposed (XLA:CPU's
-      dot reads its left operand contracting over its minor axis). It is computed as (g^T cols)^T when
-      cols is the wider operand (K > F: a 3x3 conv's 9 C taps, a 1x1 conv that narrows), so the copy is
-      of the narrower one: OFA-tiny's step 9.62 -> 8.09 s (benchmarks/bench_train.py, one process)."""
-    return jnp.einsum("bhwc,cf->bhwf", cols, kernel)
-
-
-def _channel_dot_fwd(cols, kernel):
-    return _channel_dot(cols, kernel), (cols, kernel)
-
-
-def _channel_dot_bwd(res, g):
-    cols, kernel = res
-    g = jax.lax.optimization_barrier(g)
-    if cols.shape[-1] > g.shape[-1]:  # transpose the narrower operand (see above)
-        dk = jnp.einsum("bhwf,bhwc->fc", g, cols).T
-    else:
-        dk = jnp.einsum("bhwc,bhwf->cf", cols, g)
-    return jnp.einsum("bhwf,cf->bhwc", g, kernel), dk
-
-
-_channel_dot.defvjp(_channel_dot_fwd, _channel_dot_bwd)
-
-
 class DotConv(nn.Module):
     """A bias-free square convolution computed as one dot (`CONV_IMPLS` 'dot'), NHWC in and out. Its
     parameter is nn.Conv's: 'kernel' [k, k, C_in, features], lecun_normal, so checkpoints and
@@ -177,7 +147,7 @@ class DotConv(nn.Module):
         # the taps side by side along the channels, in the kernel's row-major (i, j, c) order
         taps = _taps(_pad(x, p), k, s)
         cols = taps[0] if len(taps) == 1 else jnp.concatenate(taps, axis=-1)
-        return _channel_dot(cols, kernel.reshape(-1, self.features))
+        return channel_dot(cols, kernel.reshape(-1, self.features), True)  # models/dots.py
 
 
 def conv_layer(impl: str, features: int, k: int, s: int, padding: int, *, dtype: Any, param_dtype: Any,
