@@ -49,6 +49,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # on 2 CPU cores at batch 64 (BENCHMARKS.md), about 15 s of LLM time a game for the four steps.
     c.polish.max_games = 64
     c.polish.fallback = "raw"  # a polished game with no accepted rewrite: raw | drop
+    c.polish.rewrite = "dialogue"  # dialogue | lines: each utterance rewritten alone (small LLMs; polish --rewrite)
     c.polish.num_scenarios = 3
     c.polish.max_tokens = 96  # a rewrite of the tabletop's 1-3 turn dialogues fits in ~40-70 tokens
     c.polish.llm_batch = 64  # a 64-row decode step costs about a 32-row one here

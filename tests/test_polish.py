@@ -15,6 +15,7 @@ from data_pipelines import records as rec_lib
 from sinvig_jax import input_pipeline as ip
 from sinvig_jax.polish import __main__ as polish_cli
 from sinvig_jax.polish import dialogue as dl
+from sinvig_jax.polish import prompts as pr
 from sinvig_jax.polish.run import Settings, polish_chunk
 
 TARGET, OTHER = [12.0, 4.0, 22.0, 14.0], [2.0, 2.0, 10.0, 8.0]
@@ -134,6 +135,38 @@ def test_polish_chunk_accepts_both_variants_with_one_call_per_step():
     # the scenario depends on (seed, game) alone
     again, _, _ = polish_chunk(ScriptedLLM(), BowlGuesser(), games[::-1], Settings())
     assert [g.meta["polish"]["scenario"] for g in again[::-1]] == [g.meta["polish"]["scenario"] for g in out]
+
+
+class LineLLM(ScriptedLLM):
+    """ScriptedLLM whose rewrites answer the one-line prompts (rewrite='lines') with a labelled line."""
+
+    def _one(self, user):
+        if "\nLine: " not in user:
+            return super()._one(user)
+        line = user.rsplit("\nLine: ", 1)[1]
+        if self.mode == "empty" and line.startswith("no,"):
+            return "\n\n"
+        tag = "while cooking, " if "Situation:" in user else "so, "
+        return f'New line: "{tag}{line}"\nI hope this helps.'
+
+
+def test_polish_chunk_lines_rewrites_each_utterance_in_one_call():
+    llm, guesser = LineLLM(), BowlGuesser()
+    games = [_game(i, turns=(("is it the red one?", "no, the blue one."), ("on the left?", "yes."))) for i in range(3)]
+    out, counts, _ = polish_chunk(llm, guesser, games, Settings(rewrite="lines"))
+    assert llm.calls == 4 and llm.prompts == 3 + 3 + 2 * 3 * 5  # key points, scenarios, 5 lines a game twice
+    assert counts["enriched/accepted"] == counts["simplified/accepted"] == 3
+    assert out[0].request == "while cooking, give me the bowl"
+    assert out[0].turns == [("while cooking, is it the red one?", "while cooking, no, the blue one."),
+                            ("while cooking, on the left?", "while cooking, yes.")]
+    assert rec_lib.variants(out[0])[1].request == "so, while cooking, give me the bowl"  # simplified from enriched
+    # an empty rewritten line leaves its dialogue unparsable; the identity control repeats every line
+    _, counts, _ = polish_chunk(LineLLM("empty"), BowlGuesser(), games, Settings(rewrite="lines"))
+    assert counts["enriched/reject/parse:empty"] == 3 and counts["fallback_raw"] == 3
+    _, counts, _ = polish_chunk(pr.IdentityLLM(), BowlGuesser(), games, Settings(rewrite="lines"))
+    assert counts["enriched/reject/unchanged"] == counts["simplified/reject/unchanged"] == 3
+    with pytest.raises(ValueError, match="rewrite must be one of"):
+        Settings(rewrite="words")
 
 
 @pytest.mark.parametrize("mode,reason", [("flip", "meaning:polarity"), ("short", "parse:lines"),

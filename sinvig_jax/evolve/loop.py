@@ -229,7 +229,7 @@ def run_polish(config, checkpoint: str, world: dict, data: str, out: str, k: int
     argv = ["--data", data, "--out", out, "--checkpoint", checkpoint, "--tokenizer", world["tokenizer"],
             "--llm", p.llm, "--llm_batch", str(p.llm_batch), "--name", f"polished_r{k}", "--fallback", p.fallback,
             "--num_scenarios", str(p.num_scenarios), "--min_iou", str(p.min_iou), "--max_tokens", str(p.max_tokens),
-            "--chunk", str(p.chunk),
+            "--chunk", str(p.chunk), "--rewrite", p.get("rewrite", "dialogue"),
             "--seed", str(int(config.seed) * 1000 + k), "--no_progress"]
     argv += ["--max_games", str(p.max_games)] if p.max_games else []
     argv += ["--shard", str(hosts.index), "--num_shards", str(hosts.count)]

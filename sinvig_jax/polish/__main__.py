@@ -78,7 +78,8 @@ def run(args, *, llm=None, guesser=None) -> dict[str, Any]:
     from sinvig_jax.metric_writers import MetricWriter
 
     settings = Settings(name=args.name, seed=args.seed, num_scenarios=args.num_scenarios, max_tokens=args.max_tokens,
-                        temperature=args.temperature, min_iou=args.min_iou, fallback=args.fallback)
+                        temperature=args.temperature, min_iou=args.min_iou, fallback=args.fallback,
+                        rewrite=args.rewrite)
     reader = rec_lib.RecordReader(args.data)  # FileNotFoundError names the file
     n = len(reader) if args.max_games is None else min(len(reader), args.max_games)
     os.makedirs(args.out, exist_ok=True)
@@ -87,8 +88,10 @@ def run(args, *, llm=None, guesser=None) -> dict[str, Any]:
     run_info = {**dataclasses.asdict(settings), "input": os.path.basename(args.data),
                 "input_records": n, "input_sha256": file_fingerprint(args.data), "chunk": args.chunk,
                 "num_shards": args.num_shards, "llm": getattr(llm, "name", "llm"),
-                "guesser": getattr(guesser, "name", "guesser"), "prompts_sha": _prompts_digest(),
+                "guesser": getattr(guesser, "name", "guesser"), "prompts_sha": _prompts_digest(settings.rewrite),
                 "chunks_total": chunked.chunks_total(n, args.num_shards, args.chunk)}
+    if settings.rewrite == "dialogue":  # as runs written before the setting existed, which then resume
+        del run_info["rewrite"]
     chunked.check_run(args.out, run_info)
     chunks = chunked.shard_chunks(n, args.shard, args.num_shards, args.chunk)
     stem = lambda c: chunked.part_stem(args.out, settings.name, args.shard, args.num_shards, c)  # noqa: E731
@@ -126,10 +129,12 @@ def run(args, *, llm=None, guesser=None) -> dict[str, Any]:
     return summary
 
 
-def _prompts_digest() -> str:
+def _prompts_digest(rewrite: str = "dialogue") -> str:
+    """A digest of the templates a run uses (a run of the default rewrite mode keeps its digest)."""
     import hashlib
 
-    text = "\n".join([pr.SYSTEM, pr.KEY_POINTS, pr.SCENARIOS, pr.ENRICH, pr.SIMPLIFY])
+    rewrites = [pr.ENRICH, pr.SIMPLIFY] if rewrite == "dialogue" else [pr.ENRICH_LINE, pr.SIMPLIFY_LINE]
+    text = "\n".join([pr.SYSTEM, pr.KEY_POINTS, pr.SCENARIOS, *rewrites])
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -185,6 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max_tokens", type=int, default=160, help="tokens per LLM completion")
     p.add_argument("--temperature", type=float, default=0.0)
     p.add_argument("--min_iou", type=float, default=0.5, help="the Guesser's IoU a rewrite needs to be kept")
+    p.add_argument("--rewrite", default="dialogue", choices=pr.REWRITES,
+                   help="dialogue: the LLM rewrites each dialogue at once; lines: each utterance alone, the "
+                        "dialogue put back in order (for small LLMs that do not keep the line format)")
     p.add_argument("--fallback", default="raw", choices=("raw", "drop"),
                    help="a game with no accepted rewrite keeps its raw dialogue, or is dropped")
     p.add_argument("--chunk", type=int, default=64, help="games per published chunk (one LLM batch per step)")

@@ -24,6 +24,7 @@ _SPEAKERS = {"human": "human", "person": "human", "user": "human", "agent": "age
              "assistant": "agent"}
 _LINE = re.compile(r"^\s*(?:[-*>\d.)\s]*)?\**\s*(human|person|user|agent|robot|assistant)\s*\**\s*:\s*\**\s*(.*)$",
                    re.IGNORECASE)
+SPEAKER_TAG = re.compile(r"^\s*\**\s*(?:human|person|user|agent|robot|assistant)\s*\**\s*:\s*(.*)$", re.IGNORECASE)
 _BULLET = re.compile(r"^\s*(?:[-*\u2022]|\d+[.)])\s+(.*\S)\s*$")
 _WORD = re.compile(r"[a-z]+(?:'[a-z]+)?")
 

@@ -60,6 +60,24 @@ Dialogue:
 
 Simplified dialogue:"""
 
+# `rewrite='lines'`: each utterance rewritten alone (one batched call over every line of every game) and the
+# dialogue put back together in its order, so its structure holds by construction. For small local LLMs,
+# which rarely keep a whole dialogue's line format (the 135M model: 0 of 64 in the tabletop's round 2).
+ENRICH_LINE = """Scene: {caption}
+Situation: {scenario}
+
+In a talk about which object on the table the person wants, the {who} said the line below. Say it again \
+as the {who} would in this situation, in other words and just as short. Keep every colour, position and \
+yes or no exactly. Answer with the new line only.
+
+Line: {line}"""
+
+SIMPLIFY_LINE = """Say the line below again in plain, short words. Keep every colour, position and yes or no \
+exactly. Answer with the new line only.
+
+Line: {line}"""
+
+REWRITES = ("dialogue", "lines")
 STEPS = ("key_points", "scenarios", "enriched", "simplified")
 VARIANTS = ("enriched", "simplified")
 
@@ -86,6 +104,15 @@ def simplify(dialogue: str, num_lines: int) -> list[Message]:
     return chat(SIMPLIFY.format(dialogue=dialogue, num_lines=num_lines))
 
 
+def enrich_line(caption: str, scenario: str, speaker: str, line: str) -> list[Message]:
+    who = "robot" if speaker == "agent" else "person"
+    return chat(ENRICH_LINE.format(caption=caption or "a table with objects", scenario=scenario, who=who, line=line))
+
+
+def simplify_line(line: str) -> list[Message]:
+    return chat(SIMPLIFY_LINE.format(line=line))
+
+
 def bullet_list(items: Sequence[str]) -> str:
     return "\n".join(f"- {s}" for s in items)
 
@@ -104,7 +131,10 @@ class IdentityLLM:
         out = []
         for p in prompts:
             user = p[-1]["content"]
-            out.append(user.split("Dialogue:\n", 1)[1].split("\n\n", 1)[0] if "Dialogue:\n" in user else "")
+            if "Dialogue:\n" in user:
+                out.append(user.split("Dialogue:\n", 1)[1].split("\n\n", 1)[0])
+            else:  # a line prompt (rewrite='lines') ends with its line
+                out.append(user.rsplit("\nLine: ", 1)[1] if "\nLine: " in user else "")
         return out
 
     def close(self) -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import re
 import time
 import zlib
 from collections.abc import Sequence
@@ -49,10 +50,13 @@ class Settings:
     temperature: float = 0.0
     min_iou: float = 0.5
     fallback: str = "raw"  # raw | drop
+    rewrite: str = "dialogue"  # dialogue: one completion per rewrite | lines: one per utterance (prompts.py)
 
     def __post_init__(self):
         if self.fallback not in ("raw", "drop"):
             raise ValueError(f"fallback must be 'raw' or 'drop', got {self.fallback!r}")
+        if self.rewrite not in pr.REWRITES:
+            raise ValueError(f"rewrite must be one of {pr.REWRITES}, got {self.rewrite!r}")
         if self.num_scenarios < 1 or self.max_tokens < 8:
             raise ValueError("num_scenarios must be >= 1 and max_tokens >= 8")
 
@@ -90,13 +94,22 @@ def polish_chunk(llm, guesser: Guesser, games: Sequence[rec_lib.Record], setting
               for g, s in zip(games, scenarios, strict=True)]
 
     lines = [2 * len(g.turns) + 1 for g in games]
-    en_out = llm.complete([pr.enrich(g.caption, c, k, t, n) for g, c, k, t, n
-                           in zip(games, chosen, kp_text, texts, lines, strict=True)], **gen)
+    if settings.rewrite == "lines":
+        en_out = _by_line(llm, [_utterances(g.request, g.turns) for g in games], gen,
+                          lambda i, speaker, line: pr.enrich_line(games[i].caption, chosen[i], speaker, line))
+    else:
+        en_out = llm.complete([pr.enrich(g.caption, c, k, t, n) for g, c, k, t, n
+                               in zip(games, chosen, kp_text, texts, lines, strict=True)], **gen)
     enriched = [_parse(o, g) for o, g in zip(en_out, games, strict=True)]
     # the simplified rewrite says the enriched one again; where that did not parse, the raw dialogue
-    simp_src = [dl.format_dialogue(*e) if not isinstance(e, dl.Rejected) else t
-                for e, t in zip(enriched, texts, strict=True)]
-    si_out = llm.complete([pr.simplify(s, n) for s, n in zip(simp_src, lines, strict=True)], **gen)
+    if settings.rewrite == "lines":
+        src = [_utterances(*e) if not isinstance(e, dl.Rejected) else _utterances(g.request, g.turns)
+               for e, g in zip(enriched, games, strict=True)]
+        si_out = _by_line(llm, src, gen, lambda i, speaker, line: pr.simplify_line(line))
+    else:
+        simp_src = [dl.format_dialogue(*e) if not isinstance(e, dl.Rejected) else t
+                    for e, t in zip(enriched, texts, strict=True)]
+        si_out = llm.complete([pr.simplify(s, n) for s, n in zip(simp_src, lines, strict=True)], **gen)
     simplified = [_parse(o, g) for o, g in zip(si_out, games, strict=True)]
 
     # one Guesser call over every variant that parsed and kept its meaning
@@ -157,6 +170,35 @@ def polish_chunk(llm, guesser: Guesser, games: Sequence[rec_lib.Record], setting
     counts["variants"] = float(sum(len(a) for a in accepted))
     counts["seconds"] = time.perf_counter() - t0
     return out, counts, examples
+
+
+LINE_MAX_TOKENS = 48  # one rewritten utterance (rewrite='lines'); the tabletop's are 3-15 words
+
+
+def _utterances(request: str, turns: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
+    """[(speaker, utterance)] of a dialogue in order: the request, then each question and answer."""
+    return [("human", request)] + [x for q, a in turns for x in (("agent", q), ("human", a))]
+
+
+def _first_line(text: str) -> str:
+    """An LLM's one-line answer: its first non-empty line, without quotes or a speaker tag."""
+    line = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
+    line = re.sub(r"^(?:new |rewritten |simplified )?line\s*:\s*", "", line, flags=re.IGNORECASE)
+    m = dl.SPEAKER_TAG.match(line)
+    return (m.group(1) if m else line).strip().strip('"').strip()
+
+
+def _by_line(llm, dialogues: Sequence[Sequence[tuple[str, str]]], gen: dict, prompt) -> list[str]:
+    """Every utterance of every dialogue rewritten by one batched `llm.complete` (prompt(i, speaker, line)
+    for dialogue i), put back together as dialogue text in the original order and speakers, which
+    `_parse` then checks like a whole rewrite. An empty rewritten line leaves the dialogue unparsable."""
+    index = [(i, sp, u) for i, d in enumerate(dialogues) for sp, u in d]
+    outs = llm.complete([prompt(i, sp, u) for i, sp, u in index],
+                        **{**gen, "max_tokens": min(int(gen["max_tokens"]), LINE_MAX_TOKENS)})
+    texts: list[list[str]] = [[] for _ in dialogues]
+    for (i, sp, _), out in zip(index, outs, strict=True):
+        texts[i].append(f"{sp}: {_first_line(out)}")
+    return ["\n".join(t) for t in texts]
 
 
 def _parse(text: str, game: rec_lib.Record) -> tuple[str, list[tuple[str, str]]] | dl.Rejected:
