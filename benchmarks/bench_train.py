@@ -127,6 +127,26 @@ def build_arm(config, bs: int, enc_len: int, dec_len: int, compiler_options: dic
             "losses": [], "model": m, "bsharding": bsharding}
 
 
+def step_parser(doc: str) -> argparse.ArgumentParser:
+    """The arguments of one compiled train step of a config (profile_step.py, dot_bound.py)."""
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="configs/tabletop_tiny.py")
+    p.add_argument("--batch", type=int, default=None, help="default: config.data.batch_size")
+    p.add_argument("--enc_len", type=int, default=None, help="encoder text width; default model.max_enc_text_len")
+    p.add_argument("--dec_len", type=int, default=None, help="decoder width; default model.max_dec_len")
+    return p
+
+
+def arm_from_cli(p: argparse.ArgumentParser, argv=None) -> tuple[argparse.Namespace, list[str], dict]:
+    """(parsed args, the --config.k=v overrides, build_arm's arm) for a `step_parser` parser."""
+    rest, overrides = config_lib.split_config_args(sys.argv[1:] if argv is None else argv)
+    a = p.parse_args(rest)
+    config = config_lib.config_from_cli(a.config, overrides)
+    m = config.model
+    return a, overrides, build_arm(config, a.batch or config.data.batch_size, a.enc_len or m.max_enc_text_len,
+                                   a.dec_len or m.max_dec_len)
+
+
 def xla_option(kv: str) -> tuple[str, bool | int | str]:
     """'xla_cpu_use_onednn=true' -> ('xla_cpu_use_onednn', True): an XLA option of one --vs arm."""
     key, eq, text = kv.partition("=")

@@ -13,18 +13,15 @@ loop (model.scan) counts once per call site, so use it on unscanned configs.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import re
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.bench_train import build_arm, matmul_peak
-from sinvig_jax import config_lib
+from benchmarks.bench_train import arm_from_cli, matmul_peak, step_parser
 
 _SHAPE = re.compile(r"^(\w+)\[([\d,]*)\]")
 
@@ -74,20 +71,11 @@ def time_dot(lhs: tuple, rhs: tuple, dims, reps: int) -> float:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default="configs/tabletop_tiny.py")
-    p.add_argument("--batch", type=int, default=None)
-    p.add_argument("--enc_len", type=int, default=None)
-    p.add_argument("--dec_len", type=int, default=None)
+    p = step_parser(__doc__)
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--steps", type=int, default=3, help="timed steps of the whole train step (median)")
     p.add_argument("--top", type=int, default=12)
-    rest, overrides = config_lib.split_config_args(sys.argv[1:] if argv is None else argv)
-    a = p.parse_args(rest)
-    config = config_lib.config_from_cli(a.config, overrides)
-    m = config.model
-    arm = build_arm(config, a.batch or config.data.batch_size, a.enc_len or m.max_enc_text_len,
-                    a.dec_len or m.max_dec_len)
+    a, overrides, arm = arm_from_cli(p, argv)
     dots, convs = step_dots(arm["step"].as_text())
     times = []
     for _ in range(a.steps):
@@ -103,7 +91,8 @@ def main(argv=None) -> int:
         rows.append((count * time_dot(lhs, rhs, dims, a.reps), count, flops, lhs, rhs, dims))
     peak, n = matmul_peak(sizes=(1024, 2048), reps=5)
     dot_s, dot_flops = sum(r[0] for r in rows), sum(r[1] * r[2] for r in rows)
-    print(f"| {len(dots)} dots ({len(groups)} distinct) | ms, alone | GFLOP | GFLOP/s | % of peak |\n|---|---|---|---|---|")
+    print(f"| {len(dots)} dots ({len(groups)} distinct) | ms, alone | GFLOP | GFLOP/s | % of peak |")
+    print("|---|---|---|---|---|")
     for s, count, flops, lhs, rhs, dims in sorted(rows, reverse=True)[:a.top]:
         print(f"| {count} x {lhs} . {rhs} contracting {dims[0][0]}/{dims[0][1]} | {1e3 * s:.1f} | "
               f"{count * flops / 1e9:.2f} | {count * flops / s / 1e9:.1f} | {100 * count * flops / s / peak:.0f}% |")

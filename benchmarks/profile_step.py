@@ -17,20 +17,17 @@ Thunks whose instruction has no op_name (copies, some fused layouts) are listed 
 
 from __future__ import annotations
 
-import argparse
 import collections
 import glob
 import gzip
 import json
 import os
 import re
-import sys
 import tempfile
 
 import jax
 
-from benchmarks.bench_train import build_arm
-from sinvig_jax import config_lib
+from benchmarks.bench_train import arm_from_cli, step_parser
 
 CATEGORIES = ("convolutions", "dots", "normalisation", "dropout", "other elementwise + losses", "optimizer")
 
@@ -94,23 +91,14 @@ def scope(op: str, depth: int = 3) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default="configs/tabletop_tiny.py")
-    p.add_argument("--batch", type=int, default=None)
-    p.add_argument("--enc_len", type=int, default=None)
-    p.add_argument("--dec_len", type=int, default=None)
+    p = step_parser(__doc__)
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--top", type=int, default=15)
     p.add_argument("--depth", type=int, default=3, help="module-path parts per scope (deeper: finer groups)")
     p.add_argument("--per_class", type=int, default=0, help="also the N largest scopes of each op class")
     p.add_argument("--ops", default="", metavar="SUBSTRING",
                    help="also the largest single ops whose op_name contains SUBSTRING (e.g. 'stage1_block3')")
-    rest, overrides = config_lib.split_config_args(sys.argv[1:] if argv is None else argv)
-    a = p.parse_args(rest)
-    config = config_lib.config_from_cli(a.config, overrides)
-    m = config.model
-    arm = build_arm(config, a.batch or config.data.batch_size, a.enc_len or m.max_enc_text_len,
-                    a.dec_len or m.max_dec_len)
+    a, _, arm = arm_from_cli(p, argv)
     meta = op_names(arm["step"].as_text())
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d, create_perfetto_trace=True):

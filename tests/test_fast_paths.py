@@ -187,3 +187,30 @@ def test_channel_dot_is_einsum(k, f, barrier):
     assert gx.dtype == jnp.bfloat16 and gw.dtype == jnp.bfloat16
     np.testing.assert_allclose(np.asarray(gx, np.float32), np.einsum("bhwf,kf->bhwk", t, np.asarray(wb, np.float32)),
                                rtol=2e-2, atol=2e-2)
+
+
+def test_dot_bound_reads_the_dots_of_an_hlo_module():
+    """benchmarks/dot_bound.py: each dot's operand shapes (from their defining lines), dimension numbers and
+    FLOPs; XLA convolutions counted apart."""
+    from benchmarks.dot_bound import step_dots
+
+    hlo = """
+%fused_computation.1 (param_0.1: f32[64,128], param_1.1: f32[128,32]) -> f32[64,32] {
+  %param_0.1 = f32[64,128]{1,0} parameter(0)
+  %param_1.1 = f32[128,32]{1,0} parameter(1)
+  ROOT %dot.7 = f32[64,32]{1,0} dot(%param_0.1, %param_1.1), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+}
+
+ENTRY %main (a: f32[4,8,16], b: f32[4,16,8], x: f32[2,6,6,3]) -> f32[4,8,8] {
+  %a = f32[4,8,16]{2,1,0} parameter(0)
+  %b = f32[4,16,8]{2,1,0} parameter(1)
+  %x = f32[2,6,6,3]{3,2,1,0} parameter(2)
+  %c = f32[2,6,6,4]{3,2,1,0} convolution(%x, %x), window={size=3x3}, dim_labels=b01f_01io->b01f
+  ROOT %d = f32[4,8,8]{2,1,0} dot(%a, %b), lhs_batch_dims={0}, lhs_contracting_dims={2}, rhs_batch_dims={0}, rhs_contracting_dims={1}
+}
+"""
+    dots, convs = step_dots(hlo)
+    assert convs == 1
+    assert [(d["lhs"], d["rhs"], d["dims"], d["flops"]) for d in dots] == [
+        ((64, 128), (128, 32), (((1,), (0,)), ((), ())), 2 * 64 * 32 * 128),
+        ((4, 8, 16), (4, 16, 8), (((2,), (1,)), ((0,), (0,))), 2 * 4 * 8 * 8 * 16)]
