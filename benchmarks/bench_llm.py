@@ -31,8 +31,9 @@ _TEXT = ("The robot sees a table with a red cup, a blue bowl, two green bottles 
          "left, behind the bowl. ")
 
 
-def prompts(llm, n: int, length: int) -> list[list[int]]:
-    """n distinct ChatML prompts (default system turn, one user turn, the assistant header) of `length` ids."""
+def prompts(llm, n: int, length: int, template: int = 0) -> list[list[int]]:
+    """n distinct ChatML prompts (default system turn, one user turn, the assistant header) of `length` ids;
+    with `template`, their user turns start with the same `template` ids (a polishing prompt's fixed text)."""
     tok = llm.tokenizer
     system = tok.render_chat([{"role": "system", "content": tok.default_system}])[:-len(tok.encode("assistant\n")) - 1]
     head = [*system, tok.im_start, *tok.encode("user\n")]
@@ -40,10 +41,13 @@ def prompts(llm, n: int, length: int) -> list[list[int]]:
     room = length - len(head) - len(tail)
     if room < 1:
         raise ValueError(f"--prompt_tokens must exceed the {len(head) + len(tail)} ids of the ChatML frame")
+    if template >= room:
+        raise ValueError(f"--template_tokens must be under the {room} ids of the user turn")
+    fixed = tok.encode("Rewrite the line below in other words. " + _TEXT * (template // 20 + 2))[:template]
     out = []
     for i in range(n):
-        body = tok.encode(f"Dialogue {i}: " + _TEXT * (room // 20 + 2))[:room]
-        out.append(head + body + tail)
+        body = tok.encode(f"Dialogue {i}: " + _TEXT * (room // 20 + 2))[:room - template]
+        out.append(head + fixed + body + tail)
     return out
 
 
@@ -55,21 +59,26 @@ def main(argv=None) -> int:
     parser.add_argument("--new_tokens", type=int, default=64)
     parser.add_argument("--reps", type=int, default=2)
     parser.add_argument("--max_batch", type=int, default=64)
+    parser.add_argument("--template_tokens", type=int, default=0,
+                        help="the first N ids of every user turn the same (shared-prefix prefill applies)")
+    parser.add_argument("--min_shared_prefix", type=int, default=32,
+                        help="the backend's option (0: every prompt prefilled in full)")
     parser.add_argument("--json", default="", help="also write the rows here")
     args = parser.parse_args(argv)
 
     t0 = time.perf_counter()
-    llm = llm_lib.make(args.spec, max_batch=args.max_batch)
+    llm = llm_lib.make(args.spec, max_batch=args.max_batch, min_shared_prefix=args.min_shared_prefix)
     load_s = time.perf_counter() - t0
     print(f"# {llm.name} on {jax.devices()[0].platform}, {os.cpu_count()} CPUs ({platform.processor() or '?'}), "
           f"load average {os.getloadavg()[0]:.2f}; model load {load_s:.1f} s")
-    print(f"# prompts {args.prompt_tokens} tokens, {args.new_tokens} new tokens, greedy, best of {args.reps}\n")
+    print(f"# prompts {args.prompt_tokens} tokens ({args.template_tokens} of them a shared template; "
+          f"min_shared_prefix {args.min_shared_prefix}), {args.new_tokens} new tokens, greedy, best of {args.reps}\n")
     print("| batch | call s | CPU s | prefill s | decode s | per step ms | tok/s | decode tok/s | prefill tok/s "
           "| x batch 1 | decode x batch 1 |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     rows, base = [], None
     for b in [int(x) for x in args.batches.split(",")]:
-        batch = prompts(llm, b, args.prompt_tokens)
+        batch = prompts(llm, b, args.prompt_tokens, args.template_tokens)
         t = time.perf_counter()
         llm.generate(batch, max_tokens=args.new_tokens, stop_at_eos=False)  # compiles this shape
         compile_s = time.perf_counter() - t

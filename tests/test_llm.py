@@ -208,6 +208,27 @@ def test_cached_greedy_equals_full_forward_and_batch_equals_one_by_one(tiny):
     assert split.generate(prompts, max_tokens=12) == batch and split.last_timing["calls"] == 3
 
 
+def test_a_shared_prompt_prefix_runs_once_and_changes_nothing(tiny):
+    """Prompts that start alike (a system prompt, a template): the common prefix (rounded down to 16 tokens)
+    is prefilled once and its K/V shared by the rows; the completions are the reference's, and those of
+    the backend with sharing off."""
+    from sinvig_jax.llm.local import shared_prefix
+
+    path, tensors, llm = tiny
+    head = (llm.tokenizer.encode(" ".join(_TEXTS)) * 2)[:37]
+    prompts = [head + p[:k] for p, k in zip(_prompts(llm), (3, 9, 5, 12, 1), strict=True)]
+    assert shared_prefix(prompts, 32) == 32 and shared_prefix(prompts, 33) == 0 and shared_prefix(prompts, 0) == 0
+    assert shared_prefix([head[:20], head[:20]], 16) == 16  # each prompt keeps a token of its own
+    out = llm.generate(prompts, max_tokens=10)
+    assert llm.last_timing["shared_prefix_tokens"] == 32
+    for p, o in zip(prompts, out, strict=True):
+        assert o == reference_greedy(tensors, p, 10)
+    off = llm_lib.make(f"local:{path}", min_shared_prefix=0)
+    assert off.generate(prompts, max_tokens=10) == out and off.last_timing["shared_prefix_tokens"] == 0
+    assert llm.generate(prompts, max_tokens=10, temperature=1.0, seed=3) == off.generate(
+        prompts, max_tokens=10, temperature=1.0, seed=3)
+
+
 def test_sampling_is_deterministic_per_seed_and_batch_invariant(tiny):
     _, _, llm = tiny
     prompts = _prompts(llm)

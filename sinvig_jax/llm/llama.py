@@ -130,14 +130,23 @@ def forward(params: Params, cfg: LlamaConfig, tokens: jax.Array, positions: jax.
     return logits_of(params, cfg, x)
 
 
-def _prompt_pass(params: Params, cfg: LlamaConfig, tokens: jax.Array, positions: jax.Array, valid: jax.Array):
-    """All layers over a whole (left-padded) prompt: final hidden states and each layer's K/V [B, Hkv, T, D]."""
+def _prompt_pass(params: Params, cfg: LlamaConfig, tokens: jax.Array, positions: jax.Array, valid: jax.Array,
+                 past: list | None = None):
+    """All layers over a whole (left-padded) prompt: final hidden states and each layer's K/V [B, Hkv, T, D].
+
+    `past`: each layer's (K, V) [B, Hkv, C, D] of a prefix that every row attends to in full (a shared
+    prompt prefix, `prefill`'s `prefix`); the returned K/V then hold the prefix's slots first (C + T)."""
     mask = _self_attention_mask(valid)
+    if past is not None:
+        C = past[0][0].shape[2]
+        mask = jnp.concatenate([jnp.ones(mask.shape[:2] + (C,), bool), mask], axis=-1)
     x = embed(params, tokens)
     kvs = []
-    for layer in params["layers"]:
+    for i, layer in enumerate(params["layers"]):
         q, k, v = _qkv(layer, cfg, x, positions)
         k, v = _heads_first(k), _heads_first(v)
+        if past is not None:
+            k, v = jnp.concatenate([past[i][0], k], axis=2), jnp.concatenate([past[i][1], v], axis=2)
         x = x + linear(_attend(cfg, q, k, v, mask), layer["wo"])
         x = x + _ffn(layer, cfg, x)
         kvs.append((k, v))
@@ -145,15 +154,23 @@ def _prompt_pass(params: Params, cfg: LlamaConfig, tokens: jax.Array, positions:
 
 
 def prefill(params: Params, cfg: LlamaConfig, tokens: jax.Array, positions: jax.Array, valid: jax.Array,
-            cache_len: int) -> Cache:
+            cache_len: int, prefix: jax.Array | None = None) -> Cache:
     """The K/V cache after T prompt tokens [B, T]: slots 0..T-1 filled, T..cache_len-1 zero.
 
-    The final norm and output projection are skipped: the decoder feeds the prompt's last token itself.
+    `prefix` (int [C]): tokens every row's prompt starts with, computed once (at positions 0..C-1) and
+    shared by the rows; the cache then holds them in slots 0..C-1 and `tokens` (the rows' own rest, at
+    positions from C on) after them. The final norm and output projection are skipped: the decoder feeds
+    the prompt's last token itself.
     """
-    T = tokens.shape[1]
+    past = None
+    if prefix is not None:
+        C, B = prefix.shape[0], tokens.shape[0]
+        _, kvs = _prompt_pass(params, cfg, prefix[None], jnp.arange(C)[None], jnp.ones((1, C), bool))
+        past = [(jnp.broadcast_to(k, (B,) + k.shape[1:]), jnp.broadcast_to(v, (B,) + v.shape[1:])) for k, v in kvs]
+    T = tokens.shape[1] + (0 if prefix is None else prefix.shape[0])
     if cache_len < T:
         raise ValueError(f"a cache of {cache_len} slots cannot hold {T} prompt tokens")
-    _, kvs = _prompt_pass(params, cfg, tokens, positions, valid)
+    _, kvs = _prompt_pass(params, cfg, tokens, positions, valid, past)
     grow = ((0, 0), (0, 0), (0, cache_len - T), (0, 0))
     return {"k": [jnp.pad(k, grow) for k, _ in kvs], "v": [jnp.pad(v, grow) for _, v in kvs]}
 

@@ -37,6 +37,7 @@ from sinvig_jax.llm.base import LLM, Prompt, as_messages
 
 _MIN_PROMPT_BUCKET = 16
 _MIN_TOKENS_BUCKET = 8
+_SHARED_PREFIX_MULTIPLE = 16
 
 
 def bucket(n: int, minimum: int = 1, maximum: int | None = None, *, fine: bool = True) -> int:
@@ -53,8 +54,21 @@ def bucket(n: int, minimum: int = 1, maximum: int | None = None, *, fine: bool =
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "cache_len"))
-def _prefill(params, tokens, positions, valid, *, cfg: llama.LlamaConfig, cache_len: int):
-    return llama.prefill(params, cfg, tokens, positions, valid, cache_len)
+def _prefill(params, tokens, positions, valid, prefix, *, cfg: llama.LlamaConfig, cache_len: int):
+    return llama.prefill(params, cfg, tokens, positions, valid, cache_len, prefix)
+
+
+def shared_prefix(prompts: Sequence[Sequence[int]], minimum: int, multiple: int = _SHARED_PREFIX_MULTIPLE) -> int:
+    """The number of leading tokens every prompt shares, rounded down to `multiple` (so a run compiles few
+    shapes) and leaving each prompt at least one token of its own; 0 when that is under `minimum` (or
+    `minimum` is 0: sharing off)."""
+    if minimum <= 0 or not prompts:
+        return 0
+    first, n = prompts[0], min(len(p) for p in prompts) - 1
+    for p in prompts[1:]:
+        n = min(n, next((i for i, (a, b) in enumerate(zip(first[:n], p[:n])) if a != b), n))
+    n -= n % multiple
+    return n if n >= minimum else 0
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "prompt_len", "max_len", "sampling", "eos_id", "bos_id"))
@@ -67,7 +81,8 @@ def _decode(params, cache, max_tokens, temperature, key, *, cfg: llama.LlamaConf
     def tokens_to_logits(ids, cache, step):
         ids = jnp.where(step == 0, cache["last"], ids[:, 0])
         slot = prompt_len - 1 + step
-        key_valid = (slots[None] >= cache["start"][:, None]) & (slots[None] <= slot)
+        # a row's own tokens start at `start`; slots below `prefix` hold the prompt prefix all rows share
+        key_valid = ((slots[None] < cache["prefix"]) | (slots[None] >= cache["start"][:, None])) & (slots[None] <= slot)
         return llama.decode_step(params, cfg, ids, cache["length"] - 1 + step, slot, cache, key_valid)
 
     def mask_fn(step, tokens, vocab_size):
@@ -89,12 +104,15 @@ class LocalLLM(LLM):
     time of 32 on a 2-core CPU, as XLA's matmuls are far from peak at 32 rows), `truncate` ("error": a prompt
     that does not fit the context with its max_tokens raises ValueError; "left": its oldest tokens are
     dropped), `dtype` of weights and activations ("float32"; "bfloat16" halves memory but is slower on
-    CPUs without bf16 units).
+    CPUs without bf16 units), `min_shared_prefix` (the tokens that every prompt of a chunk starts with, the
+    system prompt and a template's fixed text, are run once for the chunk and their K/V shared by its rows
+    when there are at least this many; 0 runs every row's prompt in full).
     """
 
     accepts_images = False
 
-    def __init__(self, path: str, *, max_batch: int = 64, truncate: str = "error", dtype: str = "float32"):
+    def __init__(self, path: str, *, max_batch: int = 64, truncate: str = "error", dtype: str = "float32",
+                 min_shared_prefix: int = 32):
         if truncate not in ("error", "left"):
             raise ValueError(f"truncate must be 'error' or 'left', got {truncate!r}")
         if max_batch < 1:
@@ -103,6 +121,9 @@ class LocalLLM(LLM):
         self.config, self.tokenizer, self.path = model.config, model.tokenizer, model.path
         self.name = f"local:{model.identity}"
         self.max_batch, self.truncate = int(max_batch), truncate
+        if min_shared_prefix < 0:
+            raise ValueError(f"min_shared_prefix must be >= 0, got {min_shared_prefix}")
+        self.min_shared_prefix = int(min_shared_prefix)
         self._dtype = jnp.dtype(dtype)
         self._params = jax.tree.map(lambda a: jnp.asarray(a, self._dtype), model.params)
         self._lock = threading.Lock()
@@ -157,28 +178,31 @@ class LocalLLM(LLM):
              timing: dict) -> list[list[int]]:
         n = len(prompts)
         rows = bucket(n, maximum=self.max_batch)
-        P = bucket(max(len(p) for p in prompts), _MIN_PROMPT_BUCKET)
+        C = shared_prefix(prompts, self.min_shared_prefix)  # run once, shared by the rows
+        prefix = np.asarray(prompts[0][:C], np.int32) if C else None
+        lengths = np.array([len(p) for p in prompts] + [len(prompts[0])] * (rows - n), np.int32)
+        own = [p[C:] for p in prompts]
+        P = bucket(max(len(p) for p in own), _MIN_PROMPT_BUCKET)
         M = bucket(max_tokens, _MIN_TOKENS_BUCKET, fine=False)  # max_tokens is traced: coarse is cheap
-        prompts = prompts + [prompts[0]] * (rows - n)  # filler rows copy row 0, so they end when it does
-        lengths = np.array([len(p) for p in prompts], np.int32)
+        own = own + [own[0]] * (rows - n)  # filler rows copy row 0, so they end when it does
         tokens = np.zeros((rows, P), np.int32)
-        for r, p in enumerate(prompts):
+        for r, p in enumerate(own):
             tokens[r, P - len(p) :] = p
-        start = P - lengths
+        start = P - (lengths - C)
         slots = np.arange(P)[None]
-        positions = np.maximum(slots - start[:, None], 0).astype(np.int32)
+        positions = (C + np.maximum(slots - start[:, None], 0)).astype(np.int32)
         valid = slots >= start[:, None]
 
         t0, c0 = time.perf_counter(), time.process_time()
-        kv = _prefill(self._params, tokens[:, :-1], positions[:, :-1], valid[:, :-1], cfg=self.config,
-                      cache_len=P + M)
+        kv = _prefill(self._params, tokens[:, :-1], positions[:, :-1], valid[:, :-1],
+                      None if prefix is None else jnp.asarray(prefix), cfg=self.config, cache_len=C + P + M)
         jax.block_until_ready(kv)
         t1, c1 = time.perf_counter(), time.process_time()
-        cache = {**kv, "start": jnp.asarray(start), "last": jnp.asarray(tokens[:, -1]),
+        cache = {**kv, "start": jnp.asarray(C + start), "prefix": jnp.int32(C), "last": jnp.asarray(tokens[:, -1]),
                  "length": jnp.asarray(lengths)}
         eos = self.tokenizer.eos_id if stop_at_eos else -1
         out = _decode(self._params, cache, jnp.int32(max_tokens if stop_at_eos else M), jnp.float32(temperature),
-                      jax.random.PRNGKey(seed), cfg=self.config, prompt_len=P, max_len=M,
+                      jax.random.PRNGKey(seed), cfg=self.config, prompt_len=C + P, max_len=M,
                       sampling=temperature > 0, eos_id=eos, bos_id=self.tokenizer.im_start)
         out = np.asarray(out)
         t2, c2 = time.perf_counter(), time.process_time()
@@ -195,6 +219,7 @@ class LocalLLM(LLM):
         timing["prefill_cpu_s"] += c1 - c0
         timing["decode_cpu_s"] += c2 - c1
         timing["prompt_tokens"] += int(lengths[:n].sum())
+        timing["shared_prefix_tokens"] = timing.get("shared_prefix_tokens", 0) + C
         timing["new_tokens"] += sum(len(r) for r in results)
         timing["calls"] += 1
         return results
