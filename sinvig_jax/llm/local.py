@@ -66,7 +66,7 @@ def shared_prefix(prompts: Sequence[Sequence[int]], minimum: int, multiple: int 
         return 0
     first, n = prompts[0], min(len(p) for p in prompts) - 1
     for p in prompts[1:]:
-        n = min(n, next((i for i, (a, b) in enumerate(zip(first[:n], p[:n])) if a != b), n))
+        n = min(n, next((i for i, (a, b) in enumerate(zip(first[:n], p[:n], strict=True)) if a != b), n))
     n -= n % multiple
     return n if n >= minimum else 0
 
