@@ -45,8 +45,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.polish = ml_collections.ConfigDict()
     c.polish.enabled = True
     c.polish.llm = "local"  # local | local:FILE.gguf | openai:MODEL@URL | identity (no LLM: a control)
-    # polish the first N kept games (0 = all); the rest train raw. The local 135M LLM writes ~30 tokens/s
-    # on 2 CPU cores at batch 64 (BENCHMARKS.md), about 15 s of LLM time a game for the four steps.
+    # polish the first N kept games (0 = all); the rest train raw. The local 135M LLM takes about 7 s a
+    # game for the four steps line by line (shared-prefix prefill) and 12-16 s whole-dialogue on 2 CPU
+    # cores (BENCHMARKS.md, Polishing): a round's ~5000 kept games would take 10-20 h.
     c.polish.max_games = 64
     c.polish.fallback = "raw"  # a polished game with no accepted rewrite: raw | drop
     c.polish.rewrite = "dialogue"  # dialogue | lines: each utterance rewritten alone (small LLMs; polish --rewrite)
