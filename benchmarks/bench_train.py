@@ -159,13 +159,8 @@ def xla_option(kv: str) -> tuple[str, bool | int | str]:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default="configs/tabletop_tiny.py")
-    p.add_argument("--batch", type=int, default=None, help="default: config.data.batch_size")
+    p = step_parser(__doc__)
     p.add_argument("--steps", type=int, default=20)
-    p.add_argument("--enc_len", type=int, default=None,
-                   help="encoder text width (a length bucket); default model.max_enc_text_len")
-    p.add_argument("--dec_len", type=int, default=None, help="decoder width; default model.max_dec_len")
     p.add_argument("--vs", action="append", default=[], metavar="OVERRIDES",
                    help="another arm: 'k=v k2=v2' config overrides (repeatable); steps interleave across arms")
     p.add_argument("--curve", type=int, default=0, metavar="EVERY",

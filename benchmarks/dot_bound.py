@@ -84,11 +84,9 @@ def main(argv=None) -> int:
         jax.block_until_ready(metrics["loss"])
         times.append(time.perf_counter() - t)
     step_s = float(np.median(times))
-    groups = collections.Counter((d["lhs"], d["rhs"], d["dims"]) for d in dots)
-    rows = []
-    for (lhs, rhs, dims), count in groups.items():
-        flops = next(d["flops"] for d in dots if (d["lhs"], d["rhs"], d["dims"]) == (lhs, rhs, dims))
-        rows.append((count * time_dot(lhs, rhs, dims, a.reps), count, flops, lhs, rhs, dims))
+    groups = collections.Counter((d["lhs"], d["rhs"], d["dims"], d["flops"]) for d in dots)
+    rows = [(count * time_dot(lhs, rhs, dims, a.reps), count, flops, lhs, rhs, dims)
+            for (lhs, rhs, dims, flops), count in groups.items()]
     peak, n = matmul_peak(sizes=(1024, 2048), reps=5)
     dot_s, dot_flops = sum(r[0] for r in rows), sum(r[1] * r[2] for r in rows)
     print(f"| {len(dots)} dots ({len(groups)} distinct) | ms, alone | GFLOP | GFLOP/s | % of peak |")

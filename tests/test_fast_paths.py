@@ -23,6 +23,15 @@ class _OneConv(nn.Module):
                           param_dtype=jnp.float32, name="conv")(x)
 
 
+def _train_loss_and_grads(module, variables, args, reduce):
+    """((loss, (output, updated batch_stats)), gradients) of reduce(module(*args, train=True)), jitted."""
+    def loss(params):
+        out, stats = module.apply({**variables, "params": params}, *args, train=True, mutable=["batch_stats"])
+        return reduce(out), (out, stats)
+
+    return jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"])
+
+
 @pytest.mark.parametrize("k,s,p", [(1, 1, 0), (1, 2, 0), (3, 1, 1), (3, 2, 1), (7, 2, 3), (4, 4, 0)])
 def test_dot_conv_is_the_lax_conv(k, s, p):
     """Same 'kernel' (shape and initial values), the same outputs and gradients to float rounding, for
@@ -74,15 +83,9 @@ def test_resnet_conv_impls_share_parameters_and_agree(depth, stages, stem):
     for a, b in zip(jax.tree.leaves(v[0]), jax.tree.leaves(v[1]), strict=True):
         np.testing.assert_array_equal(a, b)
 
-    def run(net, variables):
-        def loss(params):
-            out, stats = net.apply({**variables, "params": params}, x, train=True, mutable=["batch_stats"])
-            return (out ** 2).mean(), (out, stats)
-
-        return jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"])
-
-    (l0, (o0, s0)), g0 = run(nets[0], v[0])
-    (l1, (o1, s1)), g1 = run(nets[1], v[1])
+    square_mean = lambda out: (out ** 2).mean()  # noqa: E731
+    (l0, (o0, s0)), g0 = _train_loss_and_grads(nets[0], v[0], (x,), square_mean)
+    (l1, (o1, s1)), g1 = _train_loss_and_grads(nets[1], v[1], (x,), square_mean)
     np.testing.assert_allclose(l0, l1, rtol=1e-5)
     np.testing.assert_allclose(o0, o1, rtol=1e-4, atol=1e-5)
     for a, b in zip(jax.tree.leaves((g0, s0)), jax.tree.leaves((g1, s1)), strict=True):
@@ -118,15 +121,9 @@ def test_model_fast_paths_keep_the_model():
     for a, b in zip(jax.tree.leaves(v[0]), jax.tree.leaves(v[1]), strict=True):
         np.testing.assert_array_equal(a, b)
 
-    def run(model, variables):
-        def loss(params):
-            logits, stats = model.apply({**variables, "params": params}, *batch, train=True, mutable=["batch_stats"])
-            return jax.nn.log_softmax(logits).mean(), (logits, stats)
-
-        return jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"])
-
-    (l0, (o0, s0)), g0 = run(models[0], v[0])
-    (l1, (o1, s1)), g1 = run(models[1], v[1])
+    log_softmax_mean = lambda logits: jax.nn.log_softmax(logits).mean()  # noqa: E731
+    (l0, (o0, s0)), g0 = _train_loss_and_grads(models[0], v[0], batch, log_softmax_mean)
+    (l1, (o1, s1)), g1 = _train_loss_and_grads(models[1], v[1], batch, log_softmax_mean)
     np.testing.assert_allclose(l0, l1, rtol=1e-6)
     np.testing.assert_allclose(o0, o1, rtol=1e-5, atol=1e-5)
     for a, b in zip(jax.tree.leaves((g0, s0)), jax.tree.leaves((g1, s1)), strict=True):
@@ -206,9 +203,9 @@ ENTRY %main (a: f32[4,8,16], b: f32[4,16,8], x: f32[2,6,6,3]) -> f32[4,8,8] {
   %b = f32[4,16,8]{2,1,0} parameter(1)
   %x = f32[2,6,6,3]{3,2,1,0} parameter(2)
   %c = f32[2,6,6,4]{3,2,1,0} convolution(%x, %x), window={size=3x3}, dim_labels=b01f_01io->b01f
-  ROOT %d = f32[4,8,8]{2,1,0} dot(%a, %b), lhs_batch_dims={0}, lhs_contracting_dims={2}, rhs_batch_dims={0}, rhs_contracting_dims={1}
+  ROOT %d = f32[4,8,8]{2,1,0} dot(%a, %b), lhs_batch_dims={0}, lhs_contracting_dims={2}, DIMS
 }
-"""
+""".replace("DIMS", "rhs_batch_dims={0}, rhs_contracting_dims={1}")
     dots, convs = step_dots(hlo)
     assert convs == 1
     assert [(d["lhs"], d["rhs"], d["dims"], d["flops"]) for d in dots] == [
