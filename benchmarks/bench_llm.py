@@ -51,6 +51,49 @@ def prompts(llm, n: int, length: int, template: int = 0) -> list[list[int]]:
     return out
 
 
+def roofline(llm, batches: list[int], reps: int = 5) -> dict:
+    """What this machine allows a decode step, measured here: the weights' read time (a batch-1 step
+    reads every weight once) and the matmul rate at each batch's row count on the model's own
+    FFN and output projection shapes. A b-row step needs at least max(weights / bandwidth, b x FLOPs per token / rate),
+    so decode tok/s at b over batch 1 is at most step(1) / (b x FLOPs per token / rate(b))."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    cfg, params = llm.config, llm._params
+    leaves = jax.tree.leaves(params)
+    n_params = sum(int(np.prod(x.shape)) for x in leaves)
+    weight_bytes = sum(x.size * x.dtype.itemsize for x in leaves)
+    flops_token = 2 * (n_params - cfg.vocab_size * cfg.d_model * (params.get("output") is not None))  # matmul params
+
+    def best_of(f, *args):
+        jax.block_until_ready(f(*args))
+        times = []
+        for _ in range(reps):
+            t = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            times.append(time.perf_counter() - t)
+        return min(times)
+
+    read = jax.jit(lambda ws: sum(jnp.sum(w) for w in ws))
+    read_s = best_of(read, leaves)
+    layer = params["layers"][0] if isinstance(params.get("layers"), list) else None
+    shapes = [tuple(w.shape) for w in ([layer["w_gate_up"], layer["w_down"]] if layer else [])] + [
+        tuple(params["embed"].shape)]
+    rates = {}
+    for b in batches:
+        flops, secs = 0.0, 0.0
+        for out_dim, in_dim in shapes:  # one [b, in] x [in, out] product per projection shape, summed
+            x = jnp.ones((b, in_dim), jnp.float32)
+            w = jnp.ones((out_dim, in_dim), jnp.float32)
+            secs += best_of(jax.jit(lambda x, w: jnp.einsum("bi,oi->bo", x, w)), x, w)
+            flops += 2 * b * in_dim * out_dim
+        rates[b] = flops / secs
+    return {"params": n_params, "weight_bytes": weight_bytes, "flops_per_token": flops_token,
+            "weights_read_s": read_s, "bandwidth_gb_s": weight_bytes / read_s / 1e9,
+            "matmul_gflop_s": {b: r / 1e9 for b, r in rates.items()},
+            "step_floor_ms": {b: 1000 * max(read_s, b * flops_token / rates[b]) for b in batches}}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--spec", default="local", help="a local LLM spec (see sinvig_jax.llm)")
@@ -105,10 +148,23 @@ def main(argv=None) -> int:
               f"{row['step_ms']:.0f} | "
               f"{row['tok_s']:.1f} | {row['decode_tok_s']:.1f} | {row['prefill_tok_s']:.0f} | {row['speedup']:.1f} | "
               f"{row['decode_speedup']:.1f} |", flush=True)
+    bound = roofline(llm, [r["batch"] for r in rows])
+    print(f"\n# roofline: {bound['params'] / 1e6:.1f}M parameters, {bound['weight_bytes'] / 1e6:.0f} MB read in "
+          f"{1000 * bound['weights_read_s']:.1f} ms ({bound['bandwidth_gb_s']:.1f} GB/s), "
+          f"{bound['flops_per_token'] / 1e9:.3f} GFLOP per token in matmuls")
+    print("\n| batch | matmul GFLOP/s at its rows | step floor ms | per step ms (measured) | decode x batch 1 "
+          "(measured) | at most (measured batch-1 step / floor) |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        b = r["batch"]
+        r["step_floor_ms"], r["matmul_gflop_s"] = bound["step_floor_ms"][b], bound["matmul_gflop_s"][b]
+        r["decode_speedup_bound"] = b * rows[0]["step_ms"] / r["step_floor_ms"]
+        print(f"| {b} | {r['matmul_gflop_s']:.1f} | {r['step_floor_ms']:.1f} | {r['step_ms']:.1f} | "
+              f"{r['decode_speedup']:.1f} | {r['decode_speedup_bound']:.1f} |")
     print(f"\n# load average at the end {os.getloadavg()[0]:.2f}")
     if args.json:
         with open(args.json + ".tmp", "w") as f:
-            json.dump({"llm": llm.name, "args": vars(args), "rows": rows}, f, indent=1)
+            json.dump({"llm": llm.name, "args": vars(args), "rows": rows, "roofline": bound}, f, indent=1)
         os.replace(args.json + ".tmp", args.json)
     return 0
 

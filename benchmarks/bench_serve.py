@@ -10,11 +10,13 @@ answer each question with the tabletop world's simulated user (rebuilt from the 
 truthful and dialogues as long as the model makes them), delete the session after the box. An action
 is one reply of the agent (a session start or an answer); its latency is the client's wall time.
 
-Per arm (batching on: --max_batch, --max_wait_ms; off: max_batch 1, no wait) and client count, the
-clients share --actions actions (bounded by --max_seconds too): actions/s, latency p50 / p99 and the
-mean batch size the server saw; errors are counted, and any error fails the run (exit 1). Before that
-it measures the first action of a service without warm-up (it compiles its shapes) against one after
-`Agent.warm_up` (JAX's persistent compilation cache in --compile_cache makes a rerun's warm-up a read).
+Per arm (batching on: --max_batch, --max_wait_ms, each role call split into the bucketed calls the
+warm-up's timings make cheapest; pad: the same, each role call padded to one bucket; off: max_batch
+1, no wait), --workers model threads and client count, the clients share --actions actions (bounded
+by --max_seconds too): actions/s, latency p50 / p99 and the mean batch size the server saw; errors
+are counted, and any error fails the run (exit 1). Before that it measures the first action of a
+service without warm-up (it compiles its shapes) against one after `Agent.warm_up` (JAX's persistent
+compilation cache in --compile_cache makes a rerun's warm-up a read).
 Loopback only; bounded in actions and time. Prints a markdown table; --out writes JSON.
 """
 
@@ -31,6 +33,8 @@ import time
 
 import numpy as np
 
+ARMS = ("on", "pad", "off")
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -42,9 +46,13 @@ def parse_args(argv=None):
     p.add_argument("--split", default="test")
     p.add_argument("--images", type=int, default=64, help="records to draw dialogues from")
     p.add_argument("--clients", default="1,8,32,64")
-    p.add_argument("--arms", default="on,off")
+    p.add_argument("--arms", default="on,off", help="on: batching, each role call split by the warm-up's "
+                   "timings; pad: batching, each role call padded to one bucket; off: one query at a time")
     p.add_argument("--actions", type=int, default=300, help="actions per (arm, clients) run")
     p.add_argument("--max_seconds", type=float, default=240.0, help="time bound per run")
+    p.add_argument("--workers", default="2", help="model-worker threads per service, a list runs each arm at each")
+    p.add_argument("--repeats", type=int, default=1, help="run the arms this many times, interleaved (A/B against "
+                   "a machine whose pace drifts); the table pools the repeats")
     p.add_argument("--max_batch", type=int, default=64)
     p.add_argument("--max_wait_ms", type=float, default=5.0)
     p.add_argument("--batch_buckets", default=None, help="e.g. 1,4,16,64 (default: powers of two)")
@@ -152,7 +160,18 @@ def run_load(url: str, dialogues, clients: int, actions: int, max_seconds: float
     return {"clients": clients, "actions": done, "errors": state["errors"], "error_kinds": state["error_kinds"],
             "dialogues": state["dialogues"], "seconds": wall, "actions_per_s": done / wall if wall else 0.0,
             "p50_ms": percentile(latencies, 50) * 1000, "p99_ms": percentile(latencies, 99) * 1000,
-            "mean_batch": float(np.mean(batch_sizes)) if batch_sizes else 0.0}
+            "mean_batch": float(np.mean(batch_sizes)) if batch_sizes else 0.0,
+            "latencies_ms": [round(x * 1000, 3) for x in latencies], "batch_sizes": batch_sizes}
+
+
+def pooled(runs: list[dict]) -> dict:
+    """One (arm, workers, clients) cell over its repeated runs: actions over seconds, pooled latencies."""
+    lat = [x for r in runs for x in r["latencies_ms"]]
+    sizes = [x for r in runs for x in r["batch_sizes"]]
+    seconds = sum(r["seconds"] for r in runs)
+    return {"actions": sum(r["actions"] for r in runs), "actions_per_s": sum(r["actions"] for r in runs) / seconds,
+            "p50_ms": percentile(lat, 50), "p99_ms": percentile(lat, 99),
+            "mean_batch": float(np.mean(sizes)) if sizes else 0.0}
 
 
 def first_actions(batcher_kw, agent, dialogues, n: int = 3) -> list[float]:
@@ -203,7 +222,8 @@ def main(argv=None) -> int:
         result["first_actions_cold_s"] = cold
         print(f"no warm-up: first actions {', '.join(f'{x:.2f}' for x in cold)} s", flush=True)
     t0 = time.perf_counter()
-    warm = agent.warm_up(batch_sizes=[b for b in agent.batch_buckets if b <= a.max_batch])
+    timings: dict = {}  # each warm program's seconds: the batcher's cost table for splitting a batch
+    warm = agent.warm_up(batch_sizes=[b for b in agent.batch_buckets if b <= a.max_batch], timings=timings)
     result["warmup"] = dict(warm, cache_entries_before=cache_entries)
     print(f"warm-up: {warm['programs']} programs in {warm['seconds']:.1f} s (compilation cache {cache_entries} "
           "entries before)", flush=True)
@@ -212,33 +232,49 @@ def main(argv=None) -> int:
     print(f"after warm-up: first actions {', '.join(f'{x * 1000:.0f}' for x in after)} ms", flush=True)
 
     clients = [int(c) for c in a.clients.split(",")]
-    for arm in a.arms.split(","):
-        kw = ({"max_batch": a.max_batch, "max_wait_ms": a.max_wait_ms} if arm == "on"
+    workers = [int(w) for w in a.workers.split(",")]
+    unknown = [arm for arm in a.arms.split(",") if arm not in ARMS]
+    if unknown:
+        sys.exit(f"error: unknown arms {unknown}: use {', '.join(ARMS)}")
+    for w, arm in [(w, arm) for _ in range(a.repeats) for w in workers for arm in a.arms.split(",")]:
+        kw = ({"max_batch": a.max_batch, "max_wait_ms": a.max_wait_ms, "split": arm == "on"} if arm != "off"
               else {"max_batch": 1, "max_wait_ms": 0.0})
-        batcher = Batcher(agent, warmup="none", max_queue=4096, **kw).start()
+        batcher = Batcher(agent, warmup="none", max_queue=4096, timings=timings, workers=w, **kw).start()
         batcher.ready.wait()
         with ServerThread(create_app(batcher, Limits(request_timeout_s=300.0))) as srv:
-            run_load(srv.url, dialogues, 2, 8, 60.0, seed=99)  # untimed: connections, threads, the first batches
+            run_load(srv.url, dialogues, 2, 8, 60.0, seed=99)  # untimed: connections, threads, first batches
             for n in clients:
                 r = run_load(srv.url, dialogues, n, a.actions, a.max_seconds)
-                r["batching"] = arm
+                r.update(batching=arm, workers=w)
                 result["runs"].append(r)
-                print(f"batching {arm:3s} clients {n:3d}: {r['actions']} actions in {r['seconds']:.1f} s = "
-                      f"{r['actions_per_s']:.1f}/s, p50 {r['p50_ms']:.0f} ms, p99 {r['p99_ms']:.0f} ms, mean batch "
-                      f"{r['mean_batch']:.1f}, errors {r['errors']} {r['error_kinds'] or ''}", flush=True)
+                print(f"workers {w} batching {arm:3s} clients {n:3d}: {r['actions']} actions in "
+                      f"{r['seconds']:.1f} s = {r['actions_per_s']:.1f}/s, p50 {r['p50_ms']:.0f} ms, p99 "
+                      f"{r['p99_ms']:.0f} ms, mean batch {r['mean_batch']:.1f}, errors {r['errors']} "
+                      f"{r['error_kinds'] or ''}", flush=True)
         batcher.stop()
 
-    rows = {(r["batching"], r["clients"]): r for r in result["runs"]}
-    print("\n| clients | batching on: actions/s | p50 ms | p99 ms | mean batch | batching off: actions/s | p50 ms "
-          "| p99 ms | on / off |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    cells: dict[tuple, list[dict]] = {}
+    for r in result["runs"]:
+        cells.setdefault((r["batching"], r["workers"], r["clients"]), []).append(r)
+    rows = {k: pooled(v) for k, v in cells.items()}
+    result["table"] = [dict(zip(("batching", "workers", "clients"), k, strict=True), **v) for k, v in rows.items()]
+    arms = [(arm, w) for w in workers for arm in ARMS if (arm, w, clients[0]) in rows]
+    name = {k: f"{k[0]}" + (f" x{k[1]}" if len(workers) > 1 else "") for k in arms}
+    ratios = [(k, ("off", k[1])) for k in arms if k[0] != "off" and ("off", k[1]) in arms]
+    head = ["clients"] + [f"{name[k]}: actions/s | p50 / p99 ms | mean batch" for k in arms]
+    head += [f"{name[k]} / {name[o]}" for k, o in ratios]
+    print(f"\n{'workers ' + a.workers if len(workers) == 1 else 'arm xN: N model workers'}\n")
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * (1 + 3 * len(arms) + len(ratios)))
     for n in clients:
-        on, off = rows.get(("on", n)), rows.get(("off", n))
         cells = [str(n)]
-        for r in (on, off):
-            cells += ([f"{r['actions_per_s']:.1f}", f"{r['p50_ms']:.0f}", f"{r['p99_ms']:.0f}"]
-                      + ([f"{r['mean_batch']:.1f}"] if r is on else []) if r else ["-"] * (4 if r is on else 3))
-        cells.append(f"{on['actions_per_s'] / off['actions_per_s']:.2f}x" if on and off else "-")
+        for k in arms:
+            r = rows.get((*k, n))
+            cells += ([f"{r['actions_per_s']:.1f}", f"{r['p50_ms']:.0f} / {r['p99_ms']:.0f}", f"{r['mean_batch']:.1f}"]
+                      if r else ["-"] * 3)
+        for k, o in ratios:
+            r, off = rows.get((*k, n)), rows.get((*o, n))
+            cells.append(f"{r['actions_per_s'] / off['actions_per_s']:.2f}x" if r and off else "-")
         print("| " + " | ".join(cells) + " |")
     total = sum(r["actions"] for r in result["runs"])
     errors = sum(r["errors"] for r in result["runs"])

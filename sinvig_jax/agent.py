@@ -38,9 +38,10 @@ import dataclasses
 import io
 import json
 import logging
+import math
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -212,6 +213,30 @@ def power_of_two_buckets(max_size: int, min_size: int = 1) -> tuple[int, ...]:
     return (*sizes, max_size)
 
 
+def cheapest_cover(n: int, costs: Mapping[int, float]) -> tuple[int, ...]:
+    """The batch buckets, largest first, whose calls cover n rows (each call padded to its bucket) at
+    the least total cost, by `costs` {bucket: seconds of one call}. With costs that grow with the
+    rows, 18 rows run as 16 + 2 instead of one call padded to 32; where a large bucket costs more
+    than two halves (cache effects), it is split too. Ties go to fewer calls, then to fewer padded rows."""
+    if n < 0 or not costs:
+        raise ValueError(f"cheapest_cover needs n >= 0 and costs, got n {n}, costs {dict(costs)}")
+    sizes = sorted(costs, reverse=True)
+    best = [(0.0, 0, 0)] * (n + 1)  # (cost, calls, padded rows) of the best cover of m rows
+    choice = [0] * (n + 1)
+    for m in range(1, n + 1):
+        best[m] = (math.inf, 0, 0)
+        for b in sizes:
+            cost, calls, rows = best[max(0, m - b)]
+            key = (cost + costs[b], calls + 1, rows + b)
+            if key < best[m]:
+                best[m], choice[m] = key, b
+    out, m = [], n
+    while m > 0:
+        out.append(choice[m])
+        m = max(0, m - choice[m])
+    return tuple(sorted(out, reverse=True))
+
+
 def length_buckets(max_size: int, min_size: int = 16) -> tuple[int, ...]:
     """(min_size, 1.5*min_size, 2*min_size, 3*min_size, 4*min_size, ...) below max_size, then max_size:
     a padded length is at most 1.5x the needed one (plus min_size), with ~2 sizes per doubling."""
@@ -332,15 +357,29 @@ class Agent:
         return cls(config, variables, tokenizer, **options)
 
     def warm_up(self, batch_sizes: Sequence[int] | None = None, text_lengths: Sequence[int] | None = None,
-                roles: Sequence[str] = ("stop", "ask", "ground"), progress: Callable[[str], None] | None = None
-                ) -> dict[str, float]:
+                roles: Sequence[str] = ("stop", "ask", "ground"), progress: Callable[[str], None] | None = None,
+                timings: dict[tuple[str, int, int], float] | None = None) -> dict[str, float]:
         """Compiles (and runs once, on dummy inputs) the programs that role calls on image features use,
         for every batch bucket in `batch_sizes` (default: all of `batch_buckets`) and encoder-length
         bucket in `text_lengths` (default: all of `enc_buckets`), so that no later query waits for a
         compile. Each value is rounded up to its bucket. `roles`: any of 'stop', 'ask' (also the Oracle
         and captions: the same text program) and 'ground'. Returns {'programs': n, 'seconds': s}; with a
-        persistent compilation cache (`use_compile_cache`) a later process reads them from disk."""
+        persistent compilation cache (`use_compile_cache`) a later process reads them from disk.
+        `timings`: a dict to fill with each warm program's seconds (the faster of two more runs), keyed
+        (role, batch, text length), ('image', batch, 0) for the image features: the cost table of
+        `cheapest_cover` (the service's batcher)."""
         t0 = time.perf_counter()
+
+        def timed(key, fn):
+            jax.block_until_ready(fn())
+            if timings is not None:
+                best = math.inf
+                for _ in range(2):
+                    t = time.perf_counter()
+                    jax.block_until_ready(fn())
+                    best = min(best, time.perf_counter() - t)
+                timings[key] = best
+
         unknown = set(roles) - {"stop", "ask", "ground"}
         if unknown:
             raise ValueError(f"unknown roles {sorted(unknown)}: use stop, ask, ground")
@@ -355,13 +394,15 @@ class Agent:
         gray = PreparedImage(Image.new("RGB", (self.image_size, self.image_size), (128, 128, 128)))
         programs = 0
         for b in batches:
+            timed(("image", b, 0), lambda b=b: self.image_features([gray] * b).feats)
             feats = self.image_features([gray] * b)
             programs += 1
             for n in lengths:
                 tokens = np.zeros((b, n), np.int32)
                 tokens[:, :4] = tk.BOS_ID  # a few real positions, the rest padding (as a short prompt)
+                enc = jnp.asarray(tokens)
                 for r in roles:
-                    jax.block_until_ready(calls[r](feats, jnp.asarray(tokens)))
+                    timed((r, b, n), lambda r=r, feats=feats, enc=enc: calls[r](feats, enc))
                     programs += 1
                 if progress:
                     progress(f"warm-up: batch {b}, text {n} ({time.perf_counter() - t0:.1f} s)")

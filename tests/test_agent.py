@@ -282,6 +282,26 @@ def test_buckets():
     assert [agent_lib.bucket(n, (1, 2, 4, 8)) for n in (1, 3, 5, 8)] == [1, 4, 8, 8]
 
 
+def test_cheapest_cover_against_brute_force():
+    import itertools
+
+    cover = agent_lib.cheapest_cover
+    linear = {1: 9.0, 2: 14.0, 4: 28.0, 8: 48.0, 16: 69.0, 32: 130.0, 64: 400.0}  # a CPU's shape: 64 > 2 x 32
+    assert cover(18, linear) == (16, 2) and cover(64, linear) == (32, 32) and cover(16, linear) == (16,)
+    assert cover(0, linear) == () and cover(1, linear) == (1,)
+    flat = {1: 1.0, 2: 1.0, 4: 1.0, 8: 1.0}  # an accelerator's shape: one padded call, whatever the rows
+    assert cover(5, flat) == (8,) and cover(8, flat) == (8,) and cover(9, flat) == (8, 1)
+    for costs in (linear, flat, {1: 3.0, 4: 5.0, 8: 12.0}):
+        for n in range(1, 20):
+            got = cover(n, costs)
+            assert sum(got) >= n and list(got) == sorted(got, reverse=True)
+            best = min(sum(costs[b] for b in combo) for k in range(1, n + 1)
+                       for combo in itertools.combinations_with_replacement(sorted(costs), k) if sum(combo) >= n)
+            assert sum(costs[b] for b in got) == pytest.approx(best), (n, got)
+    with pytest.raises(ValueError):
+        cover(3, {})
+
+
 def test_chat_cli_with_scripted_answers(tiny_checkpoint, tmp_path):
     img_path = tmp_path / "scene.png"
     noise_image(48, 32, 5).save(img_path)

@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sinvig_jax.agent import CORRECTION_QUESTION, Agent
+from sinvig_jax.agent import CORRECTION_QUESTION, Agent, prepare_image
 from sinvig_jax.client import Client, ServiceError
 from sinvig_jax.serve.app import Limits, create_app
-from sinvig_jax.serve.batcher import Batcher
+from sinvig_jax.serve.batcher import Batcher, Query
 from sinvig_jax.serve.server import ServerThread
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -48,7 +48,7 @@ def agent(tiny_checkpoint):
 
 @pytest.fixture(scope="module")
 def batcher(agent):
-    b = Batcher(agent, max_batch=4, max_wait_ms=50, warmup="all").start()
+    b = Batcher(agent, max_batch=4, max_wait_ms=50, warmup="all", workers=2).start()  # as the CLI's default
     assert b.ready.wait(300), b.error
     yield b
     b.stop()
@@ -125,6 +125,28 @@ def test_concurrent_sessions_share_batches(client, agent, batcher):
     assert batcher.max_batch == 4 and max(s.reply.batch_size for s in sessions) <= 4
     for s in sessions:
         s.close()
+
+
+def test_split_role_calls_answer_as_one_by_one(agent, batcher):
+    """With costs that make two small calls cheaper than one padded call, a batch's role calls are
+    split (3 rows as 2 + 1, not 4), and every query still gets the agent's own action."""
+    assert set(batcher.costs) == {"image", "stop", "ask", "ground"}  # measured by the fixture's warm-up
+    costs = {1: 1.0, 2: 1.5, 4: 10.0}
+    timings = {(r, b, 96): c for r in ("image", "stop", "ask", "ground") for b, c in costs.items()}
+    split = Batcher(agent, max_batch=4, warmup="none", timings=timings)
+    assert split.plan(3, "stop") == (2, 1) and split.plan(4, "ground") == (2, 2)
+    assert Batcher(agent, max_batch=4, warmup="none", timings=timings, split=False).plan(3, "stop") == (4,)
+    assert Batcher(agent, max_batch=4, warmup="none").plan(3, "stop") == (4,)  # no timings: pad
+    images = [noise_image(30, 24, seed=60 + k) for k in range(3)]
+    turns = [(), (("is it the red one?", "yes"),), (("is it on the left?", "no"),)]
+    queries = [Query("step", prepare_image(im), REQUEST, t) for im, t in zip(images, turns, strict=True)]
+    for q, (kind, question, box, p_yes, _, feats) in zip(queries, split._actions(queries), strict=True):
+        want = agent.step(q.image, REQUEST, q.turns)
+        assert kind == want.kind and p_yes == pytest.approx(want.p_yes, abs=1e-4) and feats is not None
+        if kind == "question":
+            assert question == want.text
+        else:
+            np.testing.assert_allclose(box, want.box, atol=0.02)
 
 
 def test_one_shot_ground_and_correction(client, agent):

@@ -12,13 +12,19 @@ with one batched call per role, as the self-play engine does for its games:
   2. the stop predictor over every query (one call),
   3. the Questioner over the 'step' queries that are not clear and under the question cap, and the
      Guesser over the rest (one call each).
-So a batch costs at most four model calls whatever its size, and throughput grows with load instead
+So a batch costs at most four role calls whatever its size, and throughput grows with load instead
 of queueing one query behind another. `max_batch=1` switches batching off (the A/B baseline).
 
-Each call pads its rows to the agent's batch bucket (repeating the first row) so jit only ever sees
-the bucketed shapes that `Agent.warm_up` compiles. Image features are kept on the host (numpy, one
-row per image) and stacked per call: one host-to-device copy per call, and no device-side gathers,
-whose shapes would depend on the batch's make-up and compile anew.
+Each call pads its rows to a batch bucket (repeating the first row) so jit only ever sees the
+bucketed shapes that `Agent.warm_up` compiles. With the warm programs' timings (measured by the
+warm-up, or passed in as `timings`), a role call runs as the cheapest set of bucketed calls that
+covers its rows (`agent.cheapest_cover`): 18 rows as 16 + 2 rather than one call padded to 32, which
+costs about twice as much on a CPU. `split=False` pads every role call to one bucket. Image features
+are kept on the host (numpy, one row per image) and stacked per call: one host-to-device copy per
+call, and no device-side gathers, whose shapes would depend on the batch's make-up and compile anew.
+
+`workers` threads each take a batch and answer it, so batches overlap: on a CPU most of a small
+batch's ops run on the thread that calls them, and one worker leaves the other core idle.
 
 A failing batch is retried query by query, so one bad query fails alone and the worker goes on.
 """
@@ -40,7 +46,7 @@ import jax
 import numpy as np
 from PIL import Image
 
-from sinvig_jax.agent import Agent, PreparedImage, bucket
+from sinvig_jax.agent import Agent, PreparedImage, bucket, cheapest_cover
 from sinvig_jax.inference import ImageFeatures
 
 log = logging.getLogger(__name__)
@@ -105,17 +111,27 @@ class Batcher:
     """The model worker (see the module docstring). Thread-safe `submit_future`; `submit` for asyncio."""
 
     def __init__(self, agent: Agent, *, max_batch: int = 64, max_wait_ms: float = 5.0, max_queue: int = 1024,
-                 warmup: str = "all", warmup_fn: Callable[[Agent], object] | None = None):
+                 warmup: str = "all", warmup_fn: Callable[[Agent], object] | None = None, split: bool = True,
+                 timings: dict[tuple[str, int, int], float] | None = None, workers: int = 1):
         if max_batch < 1 or max_batch > agent.max_batch:
             raise ValueError(f"max_batch must be in [1, {agent.max_batch}] (the agent's max_batch), got {max_batch}")
         if warmup not in ("all", "single", "none"):
             raise ValueError(f"warmup must be all, single or none, got {warmup!r}")
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
         self.agent = agent
+        self.workers = int(workers)
+        self._threads: list[threading.Thread] = []
+        self._stats_lock = threading.Lock()
         self.max_batch = int(max_batch)
         self.max_wait_s = max(0.0, float(max_wait_ms)) / 1000.0
         self.max_queue = int(max_queue)
         self.warmup = warmup
         self._warmup_fn = warmup_fn
+        self.split = bool(split)
+        self.costs: dict[str, dict[int, float]] = {}  # role -> {batch bucket: seconds}, from the timings
+        if timings:
+            self._set_costs(timings)
         self._placement = None
         self._arriving = 0  # requests being read whose query is not queued yet (see arriving())
         self._arriving_lock = threading.Lock()
@@ -136,13 +152,14 @@ class Batcher:
     def start(self) -> Batcher:
         if self._thread is None:
             self._thread = threading.Thread(target=self._run, name="sinvig-model-worker", daemon=True)
+            self._threads.append(self._thread)
             self._thread.start()
         return self
 
     def stop(self, timeout: float = 10.0) -> None:
         self._stopping.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
+        for t in self._threads:
+            t.join(timeout)
         while True:  # whatever is still queued is cancelled, not left hanging
             try:
                 self._queue.get_nowait().future.cancel()
@@ -198,7 +215,16 @@ class Batcher:
             log.exception("warm-up failed")
             self.error = e
             return
+        self._put(np.zeros((1,), np.float32))  # the placement, before other workers read it
+        for k in range(1, self.workers):  # more workers: batches run concurrently (XLA runs a small
+            # batch's ops mostly on its calling thread, so one worker leaves a CPU core idle)
+            t = threading.Thread(target=self._serve, name=f"sinvig-model-worker-{k}", daemon=True)
+            self._threads.append(t)
+            t.start()
         self.ready.set()
+        self._serve()
+
+    def _serve(self) -> None:
         while not self._stopping.is_set():
             try:
                 first = self._queue.get(timeout=0.1)
@@ -228,8 +254,30 @@ class Batcher:
             self.warmup_result = {"custom": self._warmup_fn(self.agent)}
         elif self.warmup != "none":
             batches = (1,) if self.warmup == "single" else self.warmup_batches()
-            self.warmup_result = self.agent.warm_up(batch_sizes=batches, progress=log.info)
+            timings: dict[tuple[str, int, int], float] = {}
+            self.warmup_result = self.agent.warm_up(batch_sizes=batches, progress=log.info,
+                                                    timings=timings if self.split and self.max_batch > 1 else None)
             log.info("warm-up: %d programs in %.1f s", self.warmup_result["programs"], self.warmup_result["seconds"])
+            if timings and not self.costs:
+                self._set_costs(timings)
+
+    def _set_costs(self, timings: dict[tuple[str, int, int], float]) -> None:
+        """Per role, each batch bucket's cost: its programs' seconds summed over the text lengths. A role
+        without a timing for every bucket this batcher uses keeps padding to one bucket."""
+        need = set(self.warmup_batches())
+        costs: dict[str, dict[int, float]] = {}
+        for (role, b, _), s in timings.items():
+            if b in need:
+                costs.setdefault(role, {}).setdefault(b, 0.0)
+                costs[role][b] += float(s)
+        self.costs = {r: c for r, c in costs.items() if set(c) == need}
+
+    def plan(self, n: int, role: str) -> tuple[int, ...]:
+        """The batch buckets that n rows of `role` ('image', 'stop', 'ask', 'ground') run as."""
+        if self.split and role in self.costs and n > 1:
+            return cheapest_cover(n, self.costs[role])
+        full, rest = divmod(n, self.max_batch)
+        return (self.max_batch,) * full + ((bucket(rest, self.agent.batch_buckets),) if rest else ())
 
     def _put(self, rows: np.ndarray) -> ImageFeatures:
         """Stacked host feature rows on the device, placed as the agent's own features are (committed to
@@ -245,45 +293,59 @@ class Batcher:
             actions = self._actions(batch)
         except Exception as e:  # noqa: BLE001
             if len(batch) == 1:
-                self.failed += 1
+                with self._stats_lock:
+                    self.failed += 1
                 batch[0].future.set_exception(e)
                 return
             for q in batch:  # isolate the query that fails
                 self._answer([q])
             return
         model_s = time.perf_counter() - t0
-        self.batches += 1
-        self.queries += len(batch)
-        self.batch_sizes[len(batch)] += 1
-        self.model_seconds += model_s
+        with self._stats_lock:
+            self.batches += 1
+            self.queries += len(batch)
+            self.batch_sizes[len(batch)] += 1
+            self.model_seconds += model_s
         for q, (kind, question, box, p, stopped_by, feats) in zip(batch, actions, strict=True):
             q.future.set_result(Action(kind, question, box, p, stopped_by, feats, t0 - q.enqueued, model_s,
                                        len(batch)))
 
-    def _call(self, fn, queries: Sequence[Query]):
-        """fn(images, requests, turns, features=...) over `queries` padded to their batch bucket."""
-        n = len(queries)
-        rows = list(queries) + [queries[0]] * (bucket(n, self.agent.batch_buckets) - n)
-        feats = self._put(np.stack([q.features for q in rows]))
-        out = fn([q.image for q in rows], [q.request for q in rows], [q.turns for q in rows], features=feats)
-        return out[:n]
+    def _chunks(self, items: Sequence, role: str) -> list[list]:
+        """`items` cut by `plan`, each chunk padded to its bucket by repeating its first item."""
+        out, start = [], 0
+        for b in self.plan(len(items), role):
+            part = list(items[start:start + b])
+            if not part:
+                break
+            start += len(part)
+            out.append(part + [part[0]] * (b - len(part)))
+        return out
+
+    def _call(self, fn, queries: Sequence[Query], role: str) -> list:
+        """fn(images, requests, turns, features=...) over `queries`, as planned for `role`."""
+        out: list = []
+        for rows in self._chunks(queries, role):
+            feats = self._put(np.stack([q.features for q in rows]))
+            res = fn([q.image for q in rows], [q.request for q in rows], [q.turns for q in rows], features=feats)
+            out.extend(res[:min(len(rows), len(queries) - len(out))])
+        return out
 
     def _actions(self, batch: list[Query]) -> list[tuple]:
         agent = self.agent
         missing = [q for q in batch if q.features is None]
-        if missing:  # one ResNet call for the new images, padded to the bucket (no gather of a sub-batch)
-            b = bucket(len(missing), agent.batch_buckets)
-            images = [q.image for q in missing] + [missing[0].image] * (b - len(missing))
+        done = 0
+        for images in self._chunks([q.image for q in missing], "image"):  # no gather of a sub-batch
             feats = np.asarray(agent.image_features(images).feats)
-            for q, row in zip(missing, feats, strict=False):
+            for q, row in zip(missing[done:], feats, strict=False):
                 q.features = row
-        p_yes = self._call(agent.stop_batch, batch)
+            done = min(len(missing), done + len(images))
+        p_yes = self._call(agent.stop_batch, batch, "stop")
         ask = [i for i, q in enumerate(batch) if q.kind == "step" and p_yes[i] < agent.stop_threshold
                and len(q.turns) < agent.max_turns]
         asked = set(ask)
         ground = [i for i in range(len(batch)) if i not in asked]
-        questions = self._call(agent.ask_batch, [batch[i] for i in ask]) if ask else []
-        boxes = self._call(agent.ground_batch, [batch[i] for i in ground]) if ground else []
+        questions = self._call(agent.ask_batch, [batch[i] for i in ask], "ask") if ask else []
+        boxes = self._call(agent.ground_batch, [batch[i] for i in ground], "ground") if ground else []
         out: list[tuple] = [()] * len(batch)
         for i, question in zip(ask, questions, strict=True):
             out[i] = ("question", question, None, float(p_yes[i]), None, batch[i].features)

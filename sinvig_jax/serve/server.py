@@ -45,6 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--max_batch", type=int, default=64, help="queries per batched call; 1 switches batching off")
     p.add_argument("--max_wait_ms", type=float, default=5.0, help="how long the worker gathers a batch")
+    p.add_argument("--workers", type=int, default=2, help="model-worker threads, each answering its own batch: "
+                   "on a CPU one batch's small ops run mostly on one core, so 2 use both of 2 cores")
+    p.add_argument("--no_split", action="store_true", help="pad each role call to one batch bucket instead of "
+                   "splitting it into the bucketed calls that the warm-up's timings make cheapest")
     p.add_argument("--max_queue", type=int, default=1024, help="queued queries beyond which requests get 503")
     p.add_argument("--batch_buckets", default=None, help="comma-separated batch sizes to pad to (default: powers "
                    "of two up to --max_batch); fewer buckets compile faster and pad more")
@@ -168,7 +172,8 @@ def _main(a: argparse.Namespace) -> int:
     log.info("loaded %s in %.1f s (beam %d, stop threshold %g, at most %d questions)", agent.name,
              time.perf_counter() - t0, agent.beam_size, agent.stop_threshold, agent.max_turns)
     batcher = Batcher(agent, max_batch=max(1, a.max_batch) if not a.batch_buckets else agent.max_batch,
-                      max_wait_ms=a.max_wait_ms, max_queue=a.max_queue, warmup=a.warmup).start()
+                      max_wait_ms=a.max_wait_ms, max_queue=a.max_queue, warmup=a.warmup, workers=a.workers,
+                      split=not a.no_split).start()
     app = create_app(batcher, limits, api_key=a.api_key)
 
     def announce():
