@@ -6,7 +6,8 @@
   python -m sinvig_jax.evolve --config configs/evolve_tabletop.py:smoke --workdir /tmp/evolve_smoke   # minutes
 
 Ablations are overrides (launch/evolve_ablations.sh): `--config.polish.enabled=False` (raw self-play
-dialogues), `--config.data_mode=HO` (dialogue data only, no referring / detection / caption data).
+dialogues), `--config.data_mode=HO` (dialogue data only, no referring / detection / caption data),
+`--config.round.generated=False` (the steps-only control: the rounds' training without their data).
 """
 
 import ml_collections
@@ -30,6 +31,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.round.epochs_other = 0.1  # every other source, earlier rounds' self-play data included (the paper: 0.1)
     c.round.steps = 0  # > 0: this many steps per round instead of the epochs' count
     c.round.min_steps = 200  # at least this many steps per round
+    # False: a control arm, each round trains the same way on the other sources only (no self-play, no
+    # polishing): what a round's steps alone are worth
+    c.round.generated = True
     # overrides of `train` for R1.. (R(k) starts from R(k-1)'s weights with a fresh schedule)
     c.round.overrides = ("optim.lr=5e-4", "optim.muon_lr=0.005", "optim.warmup_frac=0.1", "train.eval_every=0",
                          "train.ckpt_every=100")

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The self-evolution series on the tabletop world and the paper's ablations, by config overrides only.
 # Each arm is one `python -m sinvig_jax.evolve` run (R0 -> R2) in its own workdir, resumable; all arms
-# start from the same trained R0 (launch/tabletop_r0.sh) except HO, whose R0 is trained on dialogues only.
-#   bash launch/evolve_ablations.sh [R0_WORKDIR] [ARM ...]      arms: main no_polish identity HO (default: all)
+# start from the same trained R0 (launch/tabletop_r0.sh) except HO, whose R0 is trained on dialogues only;
+# steps_only is the control: the rounds' training on the other sources, without self-play data.
+#   bash launch/evolve_ablations.sh [R0_WORKDIR] [ARM ...]      arms: main no_polish identity HO steps_only (default: all)
 #   SEED=1 bash launch/evolve_ablations.sh workdirs/tabletop_r0 main     another seed of the main series
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -10,7 +11,7 @@ cd "$(dirname "$0")/.."
 R0=${1:-workdirs/tabletop_r0}
 shift $(( $# > 0 ? 1 : 0 )) || true
 ARMS=("$@")
-[ ${#ARMS[@]} -eq 0 ] && ARMS=(main no_polish identity HO)
+[ ${#ARMS[@]} -eq 0 ] && ARMS=(main no_polish identity HO steps_only)
 SEED=${SEED:-0}
 CONFIG=configs/evolve_tabletop.py
 for arm in "${ARMS[@]}"; do
@@ -19,7 +20,8 @@ for arm in "${ARMS[@]}"; do
     no_polish) extra=(--config.r0_checkpoint="$R0" --config.polish.enabled=False) ;;   # raw self-play dialogues
     identity)  extra=(--config.r0_checkpoint="$R0" --config.polish.llm=identity) ;;    # the filter without rewrites
     HO)        extra=(--config.data_mode=HO) ;;                                        # dialogue data only, R0 included
-    *) echo "unknown arm $arm (main no_polish identity HO)" >&2; exit 2 ;;
+    steps_only) extra=(--config.r0_checkpoint="$R0" --config.round.generated=False) ;;  # the rounds' steps, no data
+    *) echo "unknown arm $arm (main no_polish identity HO steps_only)" >&2; exit 2 ;;
   esac
   python -m sinvig_jax.evolve --config "$CONFIG" --workdir "workdirs/evolve_${arm}_s${SEED}" \
     --config.seed="$SEED" "${extra[@]}"

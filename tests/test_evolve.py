@@ -83,6 +83,11 @@ def test_mix_round_links_the_world_and_takes_the_polished_games_first(tmp_path):
     t = loop.round_train_config(c, w, mix2, "R1DIR")
     assert t.train.init_from == "R1DIR" and t.train.total_steps == mix2["steps"] and t.optim.lr == 5e-4
     assert t.data.tasks.detection == 0.0 and "refer" not in t.data.source_tasks and t.data.dir == mix2["dir"]
+    # the steps-only control: no generated data at all, the other sources at their rate, min_steps
+    c.data_mode, c.round.min_steps = "HE", 7
+    ctl = loop.mix_round(c, w, str(tmp_path / "ctl"), 2, None, None)
+    assert ctl["mixture"] == {"train": 0.1, "refer": 0.1, "twins": 0.1} and ctl["generated"] == 0
+    assert ctl["steps"] == 7 and not [n for n in os.listdir(ctl["dir"]) if n.startswith("gen_")]
 
 
 def _eval_json(path, **srs):

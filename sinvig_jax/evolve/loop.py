@@ -239,16 +239,18 @@ def run_polish(config, checkpoint: str, world: dict, data: str, out: str, k: int
             "rejections": s["rejections"], "counts": s["counts"]}
 
 
-def mix_round(config, world: dict, workdir: str, k: int, selfplay_out: dict, polish_out: dict | None) -> dict:
+def mix_round(config, world: dict, workdir: str, k: int, selfplay_out: dict | None, polish_out: dict | None) -> dict:
     """The round's data directory: links to the world's files, this round's generated data
     (`gen_r<k>`: the polished games, then the kept games beyond those polished, raw) and the earlier
-    rounds' generated data."""
+    rounds' generated data. `selfplay_out` None (`round.generated=False`, the steps-only control):
+    no generated data, the round trains on the other sources at their rate."""
     d = os.path.join(workdir, f"r{k}", "data")
     os.makedirs(d, exist_ok=True)
     for name in os.listdir(world["dir"]):
         if name.endswith(".arrayrecord"):
             _link(os.path.join(world["dir"], name), os.path.join(d, name))
-    for j in range(1, k):
+    generated_rounds = range(1, k + 1) if selfplay_out is not None else ()
+    for j in generated_rounds[:-1]:
         _link(os.path.join(workdir, f"r{j}", "data", f"gen_r{j}.arrayrecord"), os.path.join(d, f"gen_r{j}.arrayrecord"))
 
     def generated():
@@ -262,13 +264,16 @@ def mix_round(config, world: dict, workdir: str, k: int, selfplay_out: dict, pol
             if i >= polished_games:
                 yield r
 
-    n_gen = rec_lib.write_records(os.path.join(d, f"gen_r{k}.arrayrecord"), generated())
-    if n_gen == 0:
-        raise EvolveError(f"round {k}: self-play kept no game ({selfplay_out['path']}), nothing to train on")
+    n_gen = 0
+    if selfplay_out is not None:
+        n_gen = rec_lib.write_records(os.path.join(d, f"gen_r{k}.arrayrecord"), generated())
+        if n_gen == 0:
+            raise EvolveError(f"round {k}: self-play kept no game ({selfplay_out['path']}), nothing to train on")
     base = base_train_config(config, world)
     mixture = {name: float(config.round.epochs_other) for name, w in dict(base.data.mixture).items() if w > 0}
-    mixture.update({f"gen_r{j}": float(config.round.epochs_other) for j in range(1, k)})
-    mixture[f"gen_r{k}"] = float(config.round.epochs_generated)
+    mixture.update({f"gen_r{j}": float(config.round.epochs_other) for j in generated_rounds[:-1]})
+    if selfplay_out is not None:
+        mixture[f"gen_r{k}"] = float(config.round.epochs_generated)
     sizes = {name: _count_records(os.path.join(d, f"{name}.arrayrecord")) for name in mixture}
     examples = sum(mixture[n] * sizes[n] for n in mixture)
     steps = int(config.round.steps) or max(int(config.round.min_steps),
@@ -343,10 +348,12 @@ def run_eval(config, checkpoint: str, world: dict, out_dir: str, r0: str | None)
 def run_round(config, workdir: str, world: dict, k: int, previous: str, r0: str, hosts: Hosts = ONE_HOST) -> str:
     """Round k from R(k-1)'s checkpoint `previous`; returns R(k)'s."""
     rd = os.path.join(workdir, f"r{k}")
-    sp = stage(rd, "selfplay", lambda: run_selfplay(config, previous, world, os.path.join(rd, "selfplay"), k, hosts),
-               hosts=hosts, every_host=True)
-    po = None
-    if config.polish.enabled:
+    sp = po = None
+    if config.round.generated:
+        sp = stage(rd, "selfplay",
+                   lambda: run_selfplay(config, previous, world, os.path.join(rd, "selfplay"), k, hosts),
+                   hosts=hosts, every_host=True)
+    if config.round.generated and config.polish.enabled:
         po = stage(rd, "polish",
                    lambda: run_polish(config, previous, world, sp["path"], os.path.join(rd, "polish"), k, hosts),
                    hosts=hosts, every_host=True)

@@ -153,7 +153,9 @@ def write(workdir: str, config) -> dict[str, Any]:
     rows = collect(workdir, int(config.rounds))
     note = (f"Workdir `{workdir}`; rounds {config.rounds}, data mode {config.data_mode}, polishing "
             + (f"with `{config.polish.llm}` (first {config.polish.max_games or 'all'} kept games)"
-               if config.polish.enabled else "off (raw self-play dialogues)") + ". Success rates in %.")
+               if config.polish.enabled else "off (raw self-play dialogues)")
+            + ("" if config.round.get("generated", True) else "; **no generated data** (the steps-only control: "
+               "each round trains on the other sources alone)") + ". Success rates in %.")
     data = {"workdir": workdir, "rounds": rows, "config": json.loads(config.to_json_best_effort())}
     chunked.write_json(os.path.join(workdir, "report.json"), data)
     md = os.path.join(workdir, "report.md")
