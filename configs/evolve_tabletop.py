@@ -7,7 +7,8 @@
 
 Ablations are overrides (launch/evolve_ablations.sh): `--config.polish.enabled=False` (raw self-play
 dialogues), `--config.data_mode=HO` (dialogue data only, no referring / detection / caption data),
-`--config.round.generated=False` (the steps-only control: the rounds' training without their data).
+`--config.round.generated=False` (the steps-only control: the rounds' training without their data),
+`--config.selfplay.answers_fit=True` (drop games whose answers miss their questions' alternatives).
 """
 
 import ml_collections
@@ -45,6 +46,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.selfplay.min_iou = 0.5
     c.selfplay.chunk = 256
     c.selfplay.caption = True
+    # beyond the paper: keep a hit game only if each answer takes one of the alternatives its question
+    # offers (a "top or bottom?" answered "the one on the right." is dropped): R0's Oracle answers 2 in 3
+    # such questions beside the question (analysis/oracle_answers.py)
+    c.selfplay.answers_fit = False
 
     c.polish = ml_collections.ConfigDict()
     c.polish.enabled = True

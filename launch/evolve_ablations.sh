@@ -2,8 +2,9 @@
 # The self-evolution series on the tabletop world and the paper's ablations, by config overrides only.
 # Each arm is one `python -m sinvig_jax.evolve` run (R0 -> R2) in its own workdir, resumable; all arms
 # start from the same trained R0 (launch/tabletop_r0.sh) except HO, whose R0 is trained on dialogues only;
-# steps_only is the control: the rounds' training on the other sources, without self-play data.
-#   bash launch/evolve_ablations.sh [R0_WORKDIR] [ARM ...]      arms: main no_polish identity HO steps_only (default: all)
+# steps_only is the control: the rounds' training on the other sources, without self-play data; fit is
+# no_polish keeping only games whose answers take one of their questions' alternatives.
+#   bash launch/evolve_ablations.sh [R0_WORKDIR] [ARM ...]      arms: main no_polish identity HO steps_only fit (default: all)
 #   SEED=1 bash launch/evolve_ablations.sh workdirs/tabletop_r0 main     another seed of the main series
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -11,7 +12,7 @@ cd "$(dirname "$0")/.."
 R0=${1:-workdirs/tabletop_r0}
 shift $(( $# > 0 ? 1 : 0 )) || true
 ARMS=("$@")
-[ ${#ARMS[@]} -eq 0 ] && ARMS=(main no_polish identity HO steps_only)
+[ ${#ARMS[@]} -eq 0 ] && ARMS=(main no_polish identity HO steps_only fit)
 SEED=${SEED:-0}
 CONFIG=configs/evolve_tabletop.py
 for arm in "${ARMS[@]}"; do
@@ -21,7 +22,8 @@ for arm in "${ARMS[@]}"; do
     identity)  extra=(--config.r0_checkpoint="$R0" --config.polish.llm=identity) ;;    # the filter without rewrites
     HO)        extra=(--config.data_mode=HO) ;;                                        # dialogue data only, R0 included
     steps_only) extra=(--config.r0_checkpoint="$R0" --config.round.generated=False) ;;  # the rounds' steps, no data
-    *) echo "unknown arm $arm (main no_polish identity HO steps_only)" >&2; exit 2 ;;
+    fit)       extra=(--config.r0_checkpoint="$R0" --config.polish.enabled=False --config.selfplay.answers_fit=True) ;;
+    *) echo "unknown arm $arm (main no_polish identity HO steps_only fit)" >&2; exit 2 ;;
   esac
   python -m sinvig_jax.evolve --config "$CONFIG" --workdir "workdirs/evolve_${arm}_s${SEED}" \
     --config.seed="$SEED" "${extra[@]}"

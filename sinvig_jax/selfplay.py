@@ -11,10 +11,12 @@
 The last round's model plays every role on each pool image (boxes only, no request or dialogue): a
 target is drawn among the image's boxes, the Oracle states a request for it, the stop predictor, the
 Questioner and the Oracle take turns, and the Guesser grounds the final box (`selfplay_engine`). A game
-is kept when that box hits the target (IoU > `--min_iou`, the paper's 0.5), with the image's caption by
-the same model (`--no_caption` to skip). Kept games are Records (`data_pipelines.records`) with source
-`selfplay_r<round>`, the pool's image, boxes and labels, the dialogue, and in `meta.selfplay` the IoU,
-the Guesser's box, the stop probabilities and the checkpoints of each role.
+is kept when that box hits the target (IoU > `--min_iou`, the paper's 0.5), and with `--answers_fit`
+(beyond the paper) when each answer takes one of the alternatives its question offers, with the
+image's caption by the same model (`--no_caption` to skip). Kept games are Records
+(`data_pipelines.records`) with source `selfplay_r<round>`, the pool's image, boxes and labels, the
+dialogue, and in `meta.selfplay` the IoU, the Guesser's box, the stop probabilities and the
+checkpoints of each role.
 
 Output (OUT):
     run.json                 the settings that define the data; a resume with other settings is refused
@@ -60,6 +62,7 @@ from data_pipelines import records as rec_lib
 from data_pipelines._common import MISSING_IMAGE
 from sinvig_jax import chunked, cli
 from sinvig_jax.checkpoint import WEIGHTS
+from sinvig_jax.polish import dialogue as dl
 
 log = logging.getLogger("sinvig_jax.selfplay")
 
@@ -129,6 +132,10 @@ def play_chunk(engine, captioner, pool: Sequence[rec_lib.Record], indices: Seque
             owners.append((rec, i, image))
     results = engine.play(games) if games else []
     kept = [(r, o) for r, o in zip(results, owners, strict=True) if r.iou > settings["min_iou"]]
+    if settings.get("answers_fit"):  # every answer must take one of the alternatives its question offers
+        hits = len(kept)
+        kept = [(r, o) for r, o in kept if all(dl.answer_fits(q, a) for q, a in r.turns)]
+        counts["unfit_answers"] = hits - len(kept)
     captions: dict[int, str] = {}
     if kept and captioner is not None:
         first = {i: image for _, (_, i, image) in kept}  # one caption per image with a kept game
@@ -250,6 +257,8 @@ def _run(args, pool: pools.Pool) -> dict[str, Any]:
     name = args.name or f"selfplay_r{args.round}"
     settings = {"name": name, "round": args.round, "pool_name": pool.name, "seed": args.seed,
                 "games_per_image": args.games_per_image, "min_iou": args.min_iou, "skip_invalid": args.skip_invalid}
+    if args.answers_fit:  # in the run's identity only when on: earlier runs resume as they were
+        settings["answers_fit"] = True
     defining = {k: v for k, v in settings.items() if k != "skip_invalid"}  # skipping may change on a resume
     run_info = {**defining, "pool_records": n_pool, "pool_sha256": pool.fingerprint(),
                 "chunk": args.chunk, "num_shards": args.num_shards, "roles": roles, "caption": not args.no_caption,
@@ -345,6 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default=None, help="the merged file's name (default selfplay_r<round>)")
     p.add_argument("--games_per_image", type=int, default=1, help="games per pool image, on distinct targets")
     p.add_argument("--min_iou", type=float, default=0.5, help="keep games whose final box has IoU above this")
+    p.add_argument("--answers_fit", action="store_true",
+                   help="keep a hit game only if each answer takes one of the alternatives its question offers "
+                        "('top or bottom?' answered 'the one on the right.' drops it; polish.dialogue.answer_fits)")
     p.add_argument("--chunk", type=int, default=256, help="pool records per published chunk")
     p.add_argument("--num_shards", type=int, default=1, help="hosts sharing the pool")
     p.add_argument("--shard", type=int, default=0, help="this host's shard (e.g. its process index)")

@@ -100,6 +100,16 @@ def test_polarity(answer, want):
     assert dl.polarity(answer) == want
 
 
+def test_answer_fits_the_alternatives_its_question_offers():
+    q = "is it the block near the top or the block at the bottom?"
+    assert dl.answer_fits(q, "the one at the top.") and dl.answer_fits(q, "at the bottom")
+    assert not dl.answer_fits(q, "the one on the right.") and not dl.answer_fits(q, "yes, that's it.")
+    assert dl.answer_fits("the red one or the blue one?", "the blue one") and not dl.answer_fits(
+        "the red one or the blue one?", "the green one")
+    assert dl.answer_fits("is it the cup on the left?", "the one on the right.")  # no alternatives offered
+    assert dl.answer_fits("the cup or the bowl?", "the bowl")  # alternatives without colour / side / ordinal words
+
+
 def test_check_meaning_keeps_rewording_and_rejects_changed_answers():
     orig = [("is it the red one?", "no, the blue one."), ("the one on the left?", "yes.")]
     dl.check_meaning(orig, [("would that be the red one?", "nope, i'd like the blue one."),

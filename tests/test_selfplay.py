@@ -93,6 +93,23 @@ def test_the_keep_rule_and_the_records_it_writes(tokenizer):
     assert {ip.TASKS[int(e["task_id"])].value for e in exs} >= {"guesser", "questioner", "oracle_answer"}
 
 
+def test_answers_fit_drops_hit_games_whose_answers_miss_the_question():
+    class OrEngine(FakeEngine):
+        def play(self, games):  # pool image 0: an answer beside the question; 2: one of its alternatives
+            out = super().play(games)
+            for r in out:
+                bad = r.image_id == "pool-0"
+                r.turns = [("is it the cup near the top or the cup at the bottom?",
+                            "the one on the right." if bad else "the one at the top.")]
+            return out
+
+    pool = [_pool_record(i) for i in range(4)]
+    kept, counts = selfplay.play_chunk(OrEngine(), None, pool, [0, 1, 2, 3], {**SETTINGS, "answers_fit": True}, {})
+    assert sorted(r.meta["pool"]["index"] for r in kept) == [2, 2] and counts["unfit_answers"] == 2
+    kept, counts = selfplay.play_chunk(OrEngine(), None, pool, [0, 1, 2, 3], SETTINGS, {})  # off: the hit rule alone
+    assert len(kept) == 4 and "unfit_answers" not in counts
+
+
 def test_bad_pool_records_are_named_or_skipped_and_counted():
     bad = _pool_record(1)
     bad.boxes = np.asarray([[0, 0, 40, 10]], np.float32)  # outside the 32x24 image

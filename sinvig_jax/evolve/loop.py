@@ -200,6 +200,7 @@ def run_selfplay(config, checkpoint: str, world: dict, out: str, k: int, hosts: 
             "--seed", str(int(config.seed) * 1000 + k), "--tokenizer", world["tokenizer"], "--no_progress"]
     argv += ["--max_records", str(s.max_records)] if s.max_records else []
     argv += [] if s.caption else ["--no_caption"]
+    argv += ["--answers_fit"] if s.get("answers_fit") else []
     argv += ["--shard", str(hosts.index), "--num_shards", str(hosts.count)]
     selfplay.run(selfplay.build_parser().parse_args(argv))
     summary = _merged(out, hosts, lambda: selfplay.merge(out), selfplay.summarize_parts)

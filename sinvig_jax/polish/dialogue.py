@@ -120,6 +120,19 @@ def attributes(text: str) -> dict[str, frozenset[str]]:
             "ordinal": frozenset(ws & ORDINALS)}
 
 
+def answer_fits(question: str, answer: str) -> bool:
+    """Whether an answer takes one of the alternatives its question offers: for "is it the cup near the
+    top or the cup at the bottom?" its colour, side and ordinal words must be some of the question's
+    ("the one at the top." fits, "the one on the right." does not); a question that offers no such
+    alternatives ("... or ...?" without them) fits any answer. Needs no labels: the self-play filter
+    against an Oracle that answers beside the question."""
+    if " or " not in f" {' '.join(words(question))} ":
+        return True
+    offered, said = attributes(question), attributes(answer)
+    kinds = [k for k in ("colour", "side", "ordinal") if offered[k]]
+    return not kinds or (any(said[k] for k in kinds) and all(said[k] <= offered[k] for k in kinds))
+
+
 def check_meaning(original: Sequence[tuple[str, str]], rewritten: Sequence[tuple[str, str]]) -> None:
     """Raises Rejected when a rewritten turn changes what its question asks or its answer says."""
     if len(original) != len(rewritten):
