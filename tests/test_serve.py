@@ -131,6 +131,9 @@ def test_split_role_calls_answer_as_one_by_one(agent, batcher):
     """With costs that make two small calls cheaper than one padded call, a batch's role calls are
     split (3 rows as 2 + 1, not 4), and every query still gets the agent's own action."""
     assert set(batcher.costs) == {"image", "stop", "ask", "ground"}  # measured by the fixture's warm-up
+    with ServerThread(create_app(batcher, LIMITS)) as srv:
+        info = json.loads(urllib.request.urlopen(srv.url + "/v1/info", timeout=30).read())["batching"]
+    assert info["workers"] == 2 and info["split"] and set(info["call_ms"]["stop"]) == {"1", "2", "4"}
     costs = {1: 1.0, 2: 1.5, 4: 10.0}
     timings = {(r, b, 96): c for r in ("image", "stop", "ask", "ground") for b, c in costs.items()}
     split = Batcher(agent, max_batch=4, warmup="none", timings=timings)

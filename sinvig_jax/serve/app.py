@@ -475,7 +475,10 @@ def create_app(batcher: Batcher, limits: Limits | None = None, *, api_key: str |
                 "max_question_len": agent.max_text_len,
                 "batching": {"max_batch": batcher.max_batch, "max_wait_ms": batcher.max_wait_s * 1000,
                              "batch_buckets": list(batcher.warmup_batches()),
-                             "text_buckets": list(agent.enc_buckets)},
+                             "text_buckets": list(agent.enc_buckets), "workers": batcher.workers,
+                             "split": batcher.split and bool(batcher.costs),
+                             "call_ms": {role: {str(b): round(1000 * c, 3) for b, c in sorted(costs.items())}
+                                         for role, costs in batcher.costs.items()}},
                 "limits": dataclasses.asdict(limits), "api_key_required": api_key is not None,
                 "correction_question": CORRECTION_QUESTION}
 
