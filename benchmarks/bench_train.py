@@ -196,6 +196,9 @@ def main(argv=None) -> int:
             arm["times"].append(time.perf_counter() - t)
             arm["losses"].append(float(metrics["loss"]))
         peaks.append(matmul_peak(sizes=(1024, 2048), reps=3))  # the peak of this round, beside its steps
+        if a.curve and (i % a.curve == 0 or i == a.steps - 1):  # as it goes: a long curve cut short keeps its part
+            print(f"# step {i + 1}: " + ", ".join(f"{name} {arm['losses'][-1]:.6f} ({arm['times'][-1]:.2f} s)"
+                                                  for name, arm in built.items()), flush=True)
     peak, n = sorted(peaks)[len(peaks) // 2]  # the median round's
     print("| arm | device | batch | enc / dec | step ms (median) | examples/s | compile s | GFLOP/example | "
           "achieved GFLOP/s | f32 matmul peak GFLOP/s | MFU | MFU at base's FLOPs | first loss |")
