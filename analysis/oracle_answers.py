@@ -32,7 +32,7 @@ import sys
 from data_pipelines.records import read_records
 from data_pipelines.tabletop import language, semantics
 from data_pipelines.tabletop.scene import scene_from_meta
-from sinvig_jax.polish import dialogue as dl
+from sinvig_jax import answer_words as dl
 
 
 def pool_scenes(data: str, split: str) -> dict[str, object]:

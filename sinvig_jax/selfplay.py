@@ -61,8 +61,8 @@ from data_pipelines import pools, sa1b
 from data_pipelines import records as rec_lib
 from data_pipelines._common import MISSING_IMAGE
 from sinvig_jax import chunked, cli
+from sinvig_jax.answer_words import answer_fits
 from sinvig_jax.checkpoint import WEIGHTS
-from sinvig_jax.polish import dialogue as dl
 
 log = logging.getLogger("sinvig_jax.selfplay")
 
@@ -134,7 +134,7 @@ def play_chunk(engine, captioner, pool: Sequence[rec_lib.Record], indices: Seque
     kept = [(r, o) for r, o in zip(results, owners, strict=True) if r.iou > settings["min_iou"]]
     if settings.get("answers_fit"):  # every answer must take one of the alternatives its question offers
         hits = len(kept)
-        kept = [(r, o) for r, o in kept if all(dl.answer_fits(q, a) for q, a in r.turns)]
+        kept = [(r, o) for r, o in kept if all(answer_fits(q, a) for q, a in r.turns)]
         counts["unfit_answers"] = hits - len(kept)
     captions: dict[int, str] = {}
     if kept and captioner is not None:
@@ -356,7 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min_iou", type=float, default=0.5, help="keep games whose final box has IoU above this")
     p.add_argument("--answers_fit", action="store_true",
                    help="keep a hit game only if each answer takes one of the alternatives its question offers "
-                        "('top or bottom?' answered 'the one on the right.' drops it; polish.dialogue.answer_fits)")
+                        "('top or bottom?' answered 'the one on the right.' drops it; answer_words.answer_fits)")
     p.add_argument("--chunk", type=int, default=256, help="pool records per published chunk")
     p.add_argument("--num_shards", type=int, default=1, help="hosts sharing the pool")
     p.add_argument("--shard", type=int, default=0, help="this host's shard (e.g. its process index)")

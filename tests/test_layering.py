@@ -30,7 +30,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
               "data_pipelines.detection", "data_pipelines.guesswhat", "data_pipelines.invig", "data_pipelines.refcoco",
               "data_pipelines.sa1b", "data_pipelines.pools", "data_pipelines.samples",
               "data_pipelines.visdial", "data_pipelines.tfds_records"), ("foundation",)),
-    ("text", ("sinvig_jax.tokenizer", "sinvig_jax.prompts"), ("foundation", "host")),
+    ("text", ("sinvig_jax.tokenizer", "sinvig_jax.prompts", "sinvig_jax.answer_words"), ("foundation", "host")),
     ("model", ("sinvig_jax.models", "sinvig_jax.models.*", "sinvig_jax.optim"), ("foundation", "host", "text")),
     ("configs", ("configs", "configs.*"), ("foundation", "model")),
     ("decoding", ("sinvig_jax.decoding", "sinvig_jax.inference", "sinvig_jax.llm", "sinvig_jax.llm.*"),
