@@ -370,15 +370,18 @@ class Agent:
         `cheapest_cover` (the service's batcher)."""
         t0 = time.perf_counter()
 
-        def timed(key, fn):
-            jax.block_until_ready(fn())
+        def timed(key, fn, ready=lambda out: out):
+            """fn()'s first (compiling) result; with `timings`, its seconds as the faster of two more runs."""
+            first = fn()
+            jax.block_until_ready(ready(first))
             if timings is not None:
                 best = math.inf
                 for _ in range(2):
                     t = time.perf_counter()
-                    jax.block_until_ready(fn())
+                    jax.block_until_ready(ready(fn()))
                     best = min(best, time.perf_counter() - t)
                 timings[key] = best
+            return first
 
         unknown = set(roles) - {"stop", "ask", "ground"}
         if unknown:
@@ -394,8 +397,7 @@ class Agent:
         gray = PreparedImage(Image.new("RGB", (self.image_size, self.image_size), (128, 128, 128)))
         programs = 0
         for b in batches:
-            timed(("image", b, 0), lambda b=b: self.image_features([gray] * b).feats)
-            feats = self.image_features([gray] * b)
+            feats = timed(("image", b, 0), lambda b=b: self.image_features([gray] * b), lambda f: f.feats)
             programs += 1
             for n in lengths:
                 tokens = np.zeros((b, n), np.int32)

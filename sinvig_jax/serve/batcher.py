@@ -136,7 +136,6 @@ class Batcher:
         self._arriving = 0  # requests being read whose query is not queued yet (see arriving())
         self._arriving_lock = threading.Lock()
         self._queue: queue.Queue[Query] = queue.Queue()
-        self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
         self.ready = threading.Event()
         self.warmup_result: dict | None = None
@@ -150,10 +149,9 @@ class Batcher:
 
     # -- life cycle ------------------------------------------------------------------------------------
     def start(self) -> Batcher:
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="sinvig-model-worker", daemon=True)
-            self._threads.append(self._thread)
-            self._thread.start()
+        if not self._threads:
+            self._threads.append(threading.Thread(target=self._run, name="sinvig-model-worker", daemon=True))
+            self._threads[0].start()
         return self
 
     def stop(self, timeout: float = 10.0) -> None:
@@ -215,7 +213,7 @@ class Batcher:
             log.exception("warm-up failed")
             self.error = e
             return
-        self._put(np.zeros((1,), np.float32))  # the placement, before other workers read it
+        self._placement = self._feature_placement()  # once, before other workers read it
         for k in range(1, self.workers):  # more workers: batches run concurrently (XLA runs a small
             # batch's ops mostly on its calling thread, so one worker leaves a CPU core idle)
             t = threading.Thread(target=self._serve, name=f"sinvig-model-worker-{k}", daemon=True)
@@ -283,9 +281,12 @@ class Batcher:
         """Stacked host feature rows on the device, placed as the agent's own features are (committed to
         its device or not, as its weights are): jit keys its compiled programs on that too."""
         if self._placement is None:
-            feats = self.agent.image_features([_gray(self.agent.image_size)]).feats
-            self._placement = feats.sharding if feats.committed else False
+            self._placement = self._feature_placement()
         return ImageFeatures(jax.device_put(rows, self._placement or None))
+
+    def _feature_placement(self):
+        feats = self.agent.image_features([_gray(self.agent.image_size)]).feats
+        return feats.sharding if feats.committed else False
 
     def _answer(self, batch: list[Query]) -> None:
         t0 = time.perf_counter()
@@ -310,35 +311,34 @@ class Batcher:
             q.future.set_result(Action(kind, question, box, p, stopped_by, feats, t0 - q.enqueued, model_s,
                                        len(batch)))
 
-    def _chunks(self, items: Sequence, role: str) -> list[list]:
-        """`items` cut by `plan`, each chunk padded to its bucket by repeating its first item."""
+    def _chunks(self, items: Sequence, role: str) -> list[tuple[list, list]]:
+        """(part, rows) per call: `items` cut by `plan`, rows = the part padded to its bucket by
+        repeating its first item."""
         out, start = [], 0
         for b in self.plan(len(items), role):
             part = list(items[start:start + b])
             if not part:
                 break
             start += len(part)
-            out.append(part + [part[0]] * (b - len(part)))
+            out.append((part, part + [part[0]] * (b - len(part))))
         return out
 
     def _call(self, fn, queries: Sequence[Query], role: str) -> list:
         """fn(images, requests, turns, features=...) over `queries`, as planned for `role`."""
         out: list = []
-        for rows in self._chunks(queries, role):
+        for part, rows in self._chunks(queries, role):
             feats = self._put(np.stack([q.features for q in rows]))
             res = fn([q.image for q in rows], [q.request for q in rows], [q.turns for q in rows], features=feats)
-            out.extend(res[:min(len(rows), len(queries) - len(out))])
+            out.extend(res[:len(part)])
         return out
 
     def _actions(self, batch: list[Query]) -> list[tuple]:
         agent = self.agent
         missing = [q for q in batch if q.features is None]
-        done = 0
-        for images in self._chunks([q.image for q in missing], "image"):  # no gather of a sub-batch
-            feats = np.asarray(agent.image_features(images).feats)
-            for q, row in zip(missing[done:], feats, strict=False):
+        for part, rows in self._chunks(missing, "image"):  # no gather of a sub-batch
+            feats = np.asarray(agent.image_features([q.image for q in rows]).feats)
+            for q, row in zip(part, feats, strict=False):
                 q.features = row
-            done = min(len(missing), done + len(images))
         p_yes = self._call(agent.stop_batch, batch, "stop")
         ask = [i for i, q in enumerate(batch) if q.kind == "step" and p_yes[i] < agent.stop_threshold
                and len(q.turns) < agent.max_turns]
