@@ -29,6 +29,8 @@ import collections
 import os
 import sys
 
+import numpy as np
+
 from data_pipelines.records import read_records
 from data_pipelines.tabletop import language, semantics
 from data_pipelines.tabletop.scene import scene_from_meta
@@ -71,8 +73,6 @@ def request_candidates(scene, target: int, request: str, request_desc: dict | No
 
 def judge(scene, target: int, turns, request: str = "", request_desc: dict | None = None) -> list[dict]:
     """One row per turn: kind ('yn' | 'open' | 'unparsed'), agreement, the truthful answer."""
-    import numpy as np
-
     rng = np.random.default_rng(0)
     cands, rows = request_candidates(scene, target, request, request_desc), []
     for question, answer in turns:

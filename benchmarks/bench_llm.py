@@ -53,9 +53,9 @@ def prompts(llm, n: int, length: int, template: int = 0) -> list[list[int]]:
 
 def roofline(llm, batches: list[int], reps: int = 5) -> dict:
     """What this machine allows a decode step, measured here: the weights' read time (a batch-1 step
-    reads every weight once) and the matmul rate at each batch's row count on the model's own
-    FFN and output projection shapes. A b-row step needs at least max(weights / bandwidth, b x FLOPs per token / rate),
-    so decode tok/s at b over batch 1 is at most step(1) / (b x FLOPs per token / rate(b))."""
+    reads every weight once) and the matmul rate at each batch's row count on the model's own FFN and
+    output projection shapes. A b-row step needs at least max(weights / bandwidth, b x FLOPs per
+    token / rate), so decode tok/s at b over batch 1 is at most step(1) / (b x FLOPs per token / rate(b))."""
     import jax.numpy as jnp
     import numpy as np
 

@@ -253,10 +253,10 @@ def main(argv=None) -> int:
                       f"{r['error_kinds'] or ''}", flush=True)
         batcher.stop()
 
-    cells: dict[tuple, list[dict]] = {}
+    repeats: dict[tuple, list[dict]] = {}  # (arm, workers, clients) -> its runs
     for r in result["runs"]:
-        cells.setdefault((r["batching"], r["workers"], r["clients"]), []).append(r)
-    rows = {k: pooled(v) for k, v in cells.items()}
+        repeats.setdefault((r["batching"], r["workers"], r["clients"]), []).append(r)
+    rows = {k: pooled(v) for k, v in repeats.items()}
     result["table"] = [dict(zip(("batching", "workers", "clients"), k, strict=True), **v) for k, v in rows.items()]
     arms = [(arm, w) for w in workers for arm in ARMS if (arm, w, clients[0]) in rows]
     name = {k: f"{k[0]}" + (f" x{k[1]}" if len(workers) > 1 else "") for k in arms}

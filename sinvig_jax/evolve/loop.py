@@ -250,8 +250,8 @@ def mix_round(config, world: dict, workdir: str, k: int, selfplay_out: dict | No
     for name in os.listdir(world["dir"]):
         if name.endswith(".arrayrecord"):
             _link(os.path.join(world["dir"], name), os.path.join(d, name))
-    generated_rounds = range(1, k + 1) if selfplay_out is not None else ()
-    for j in generated_rounds[:-1]:
+    earlier = range(1, k) if selfplay_out is not None else ()  # the earlier rounds' generated data
+    for j in earlier:
         _link(os.path.join(workdir, f"r{j}", "data", f"gen_r{j}.arrayrecord"), os.path.join(d, f"gen_r{j}.arrayrecord"))
 
     def generated():
@@ -272,7 +272,7 @@ def mix_round(config, world: dict, workdir: str, k: int, selfplay_out: dict | No
             raise EvolveError(f"round {k}: self-play kept no game ({selfplay_out['path']}), nothing to train on")
     base = base_train_config(config, world)
     mixture = {name: float(config.round.epochs_other) for name, w in dict(base.data.mixture).items() if w > 0}
-    mixture.update({f"gen_r{j}": float(config.round.epochs_other) for j in generated_rounds[:-1]})
+    mixture.update({f"gen_r{j}": float(config.round.epochs_other) for j in earlier})
     if selfplay_out is not None:
         mixture[f"gen_r{k}"] = float(config.round.epochs_generated)
     sizes = {name: _count_records(os.path.join(d, f"{name}.arrayrecord")) for name in mixture}
