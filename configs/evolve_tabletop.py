@@ -8,7 +8,8 @@
 Ablations are overrides (launch/evolve_ablations.sh): `--config.polish.enabled=False` (raw self-play
 dialogues), `--config.data_mode=HO` (dialogue data only, no referring / detection / caption data),
 `--config.round.generated=False` (the steps-only control: the rounds' training without their data),
-`--config.selfplay.answers_fit=True` (drop games whose answers miss their questions' alternatives).
+`--config.selfplay.answers_fit=True` (drop games whose answers miss their questions' alternatives),
+`--config.selfplay.oracle_user=True` (an upper bound: the world's truthful user plays the Oracle in self-play).
 """
 
 import ml_collections
@@ -50,6 +51,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # offers (a "top or bottom?" answered "the one on the right." is dropped): R0's Oracle answers 2 in 3
     # such questions beside the question (analysis/oracle_answers.py)
     c.selfplay.answers_fit = False
+    # beyond the paper, an upper bound of the loop: the world's truthful scripted user (the pool's scene
+    # graphs) states the requests and answers in self-play instead of R(k-1)'s Oracle
+    c.selfplay.oracle_user = False
 
     c.polish = ml_collections.ConfigDict()
     c.polish.enabled = True

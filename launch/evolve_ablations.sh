@@ -3,8 +3,11 @@
 # Each arm is one `python -m sinvig_jax.evolve` run (R0 -> R2) in its own workdir, resumable; all arms
 # start from the same trained R0 (launch/tabletop_r0.sh) except HO, whose R0 is trained on dialogues only;
 # steps_only is the control: the rounds' training on the other sources, without self-play data; fit is
-# no_polish keeping only games whose answers take one of their questions' alternatives.
-#   bash launch/evolve_ablations.sh [R0_WORKDIR] [ARM ...]      arms: main no_polish identity HO steps_only fit (default: all)
+# no_polish keeping only games whose answers take one of their questions' alternatives; user_oracle is the
+# upper bound where the world's truthful user plays the Oracle in self-play; gentle is no_polish with the
+# rounds trained at a fifth of the default rates.
+#   bash launch/evolve_ablations.sh [R0_WORKDIR] [ARM ...]
+#       arms: main no_polish identity HO steps_only fit user_oracle gentle (default: the first six)
 #   SEED=1 bash launch/evolve_ablations.sh workdirs/tabletop_r0 main     another seed of the main series
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -14,6 +17,7 @@ shift $(( $# > 0 ? 1 : 0 )) || true
 ARMS=("$@")
 [ ${#ARMS[@]} -eq 0 ] && ARMS=(main no_polish identity HO steps_only fit)
 SEED=${SEED:-0}
+GENTLE=(--config.round.overrides='("optim.lr=1e-4", "optim.muon_lr=0.001", "optim.warmup_frac=0.1", "train.eval_every=0", "train.ckpt_every=100")')
 CONFIG=configs/evolve_tabletop.py
 for arm in "${ARMS[@]}"; do
   case "$arm" in
@@ -23,7 +27,9 @@ for arm in "${ARMS[@]}"; do
     HO)        extra=(--config.data_mode=HO) ;;                                        # dialogue data only, R0 included
     steps_only) extra=(--config.r0_checkpoint="$R0" --config.round.generated=False) ;;  # the rounds' steps, no data
     fit)       extra=(--config.r0_checkpoint="$R0" --config.polish.enabled=False --config.selfplay.answers_fit=True) ;;
-    *) echo "unknown arm $arm (main no_polish identity HO steps_only fit)" >&2; exit 2 ;;
+    user_oracle) extra=(--config.r0_checkpoint="$R0" --config.polish.enabled=False --config.selfplay.oracle_user=True) ;;
+    gentle)    extra=(--config.r0_checkpoint="$R0" --config.polish.enabled=False "${GENTLE[@]}") ;;
+    *) echo "unknown arm $arm (main no_polish identity HO steps_only fit user_oracle gentle)" >&2; exit 2 ;;
   esac
   python -m sinvig_jax.evolve --config "$CONFIG" --workdir "workdirs/evolve_${arm}_s${SEED}" \
     --config.seed="$SEED" "${extra[@]}"

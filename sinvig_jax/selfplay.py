@@ -13,7 +13,9 @@ target is drawn among the image's boxes, the Oracle states a request for it, the
 Questioner and the Oracle take turns, and the Guesser grounds the final box (`selfplay_engine`). A game
 is kept when that box hits the target (IoU > `--min_iou`, the paper's 0.5), and with `--answers_fit`
 (beyond the paper) when each answer takes one of the alternatives its question offers, with the
-image's caption by the same model (`--no_caption` to skip). Kept games are Records
+image's caption by the same model (`--no_caption` to skip). `--oracle_user` (beyond the paper, an
+upper bound of the loop) has the world's truthful scripted user state the request and answer instead
+of the model's Oracle: what a perfect Oracle would give the next round. Kept games are Records
 (`data_pipelines.records`) with source `selfplay_r<round>`, the pool's image, boxes and labels, the
 dialogue, and in `meta.selfplay` the IoU, the Guesser's box, the stop probabilities and the
 checkpoints of each role.
@@ -107,12 +109,13 @@ def play_chunk(engine, captioner, pool: Sequence[rec_lib.Record], indices: Seque
     """Plays the games of the pool records `indices` (one `engine.play` call, batched across them) and
     returns the kept games' Records and the chunk's counts."""
     from sinvig_jax.agent import prepare_image
-    from sinvig_jax.selfplay_engine import GameSpec
+    from sinvig_jax.selfplay_engine import GameSpec, answerer_from_users
 
     t0 = time.perf_counter()
     counts = {"records": len(indices), "invalid_records": 0, "no_boxes": 0, "games": 0, "kept": 0,
               "rejected_outputs": 0, "turns": 0, "kept_turns": 0, "stopped_by_predictor": 0, "iou_sum": 0.0}
     games, owners = [], []
+    users_of: list[tuple[rec_lib.Record, int, int]] = []  # (record, target, pool index) per game
     for rec, i in zip(pool, indices, strict=True):
         try:
             rec.validate()
@@ -130,7 +133,14 @@ def play_chunk(engine, captioner, pool: Sequence[rec_lib.Record], indices: Seque
         for t in targets:
             games.append(GameSpec(image=image, target_box=rec.boxes[t], image_id=rec.image_id, target_index=t))
             owners.append((rec, i, image))
-    results = engine.play(games) if games else []
+            users_of.append((rec, t, i))
+    if settings.get("oracle_user") and games:  # the world's truthful user states the request and answers
+        users = scripted_pool_users(users_of, settings["seed"])
+        for g, u in zip(games, users, strict=True):
+            g.request = u.request()
+        results = engine.play(games, answer_fn=answerer_from_users(users))
+    else:
+        results = engine.play(games) if games else []
     kept = [(r, o) for r, o in zip(results, owners, strict=True) if r.iou > settings["min_iou"]]
     if settings.get("answers_fit"):  # every answer must take one of the alternatives its question offers
         hits = len(kept)
@@ -156,6 +166,21 @@ def play_chunk(engine, captioner, pool: Sequence[rec_lib.Record], indices: Seque
                   stopped_by_predictor=sum(r.stopped_by == "predictor" for r in results),
                   iou_sum=float(sum(r.iou for r in results)), seconds=time.perf_counter() - t0)
     return out, counts
+
+
+def scripted_pool_users(games: Sequence[tuple[rec_lib.Record, int, int]], seed: int) -> list[Any]:
+    """The pool records' world's scripted user of each (record, target, pool index) game
+    (`worlds.user_world(...).pool_users`): truthful, seeded by (seed, pool index, target)."""
+    from sinvig_jax.evaluators import SectionUnavailable, worlds
+
+    records = [g[0] for g in games]
+    world = worlds.user_world(records)
+    if not hasattr(world, "pool_users"):
+        raise SelfPlayError(f"--oracle_user: the pool's world ({world.__name__}) has no scripted pool users")
+    try:
+        return world.pool_users(records, [g[1] for g in games], [g[2] for g in games], seed)
+    except SectionUnavailable as e:
+        raise SelfPlayError(f"--oracle_user: {e}") from e
 
 
 # -- files ------------------------------------------------------------------------------------------
@@ -259,6 +284,9 @@ def _run(args, pool: pools.Pool) -> dict[str, Any]:
                 "games_per_image": args.games_per_image, "min_iou": args.min_iou, "skip_invalid": args.skip_invalid}
     if args.answers_fit:  # in the run's identity only when on: earlier runs resume as they were
         settings["answers_fit"] = True
+    if args.oracle_user:
+        settings["oracle_user"] = True
+        roles["oracle"] = "the world's scripted user"
     defining = {k: v for k, v in settings.items() if k != "skip_invalid"}  # skipping may change on a resume
     run_info = {**defining, "pool_records": n_pool, "pool_sha256": pool.fingerprint(),
                 "chunk": args.chunk, "num_shards": args.num_shards, "roles": roles, "caption": not args.no_caption,
@@ -357,6 +385,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--answers_fit", action="store_true",
                    help="keep a hit game only if each answer takes one of the alternatives its question offers "
                         "('top or bottom?' answered 'the one on the right.' drops it; answer_words.answer_fits)")
+    p.add_argument("--oracle_user", action="store_true",
+                   help="beyond the paper, an upper bound: the pool's world's truthful scripted user (the pool "
+                        "records' scene graphs) states each request and answers in place of the model's Oracle")
     p.add_argument("--chunk", type=int, default=256, help="pool records per published chunk")
     p.add_argument("--num_shards", type=int, default=1, help="hosts sharing the pool")
     p.add_argument("--shard", type=int, default=0, help="this host's shard (e.g. its process index)")

@@ -2,7 +2,9 @@
 command on the tiny checkpoint: chunks published and merged, a crashed chunk replayed to the same
 bytes, other settings refused by name, two shards giving the games of one, bad pool records named."""
 
+import dataclasses
 import io
+import itertools
 import json
 import os
 import types
@@ -108,6 +110,34 @@ def test_answers_fit_drops_hit_games_whose_answers_miss_the_question():
     assert sorted(r.meta["pool"]["index"] for r in kept) == [2, 2] and counts["unfit_answers"] == 2
     kept, counts = selfplay.play_chunk(OrEngine(), None, pool, [0, 1, 2, 3], SETTINGS, {})  # off: the hit rule alone
     assert len(kept) == 4 and "unfit_answers" not in counts
+
+
+def test_oracle_user_has_the_worlds_truthful_user_state_requests_and_answer(tiny_world):
+    class AskingEngine(FakeEngine):
+        def play(self, games, answer_fn=None):  # asks each game one question and keeps the user's answers
+            self.requests = [g.request for g in games]
+            answers = answer_fn(list(range(len(games))), ["what color is it?"] * len(games))
+            out = super().play(games)
+            for r, g, a in zip(out, games, answers, strict=True):
+                r.request, r.turns = g.request, [("what color is it?", a)]
+            return out
+
+    pool = list(itertools.islice(rec_lib.read_records(os.path.join(tiny_world["dir"], "unlabeled.arrayrecord")), 4))
+    settings = {**SETTINGS, "oracle_user": True}
+    engine = AskingEngine()
+    roles = {"oracle": "the world's scripted user"}
+    kept, counts = selfplay.play_chunk(engine, None, pool, [0, 1, 2, 3], settings, roles)
+    assert all(engine.requests) and len(engine.requests) == counts["games"] == 8
+    scenes = {r.image_id: r.meta["scene"] for r in pool}
+    for r in kept:  # the truthful answer names the target's colour, read from the pool's scene graph
+        colour = scenes[r.meta["pool"]["image_id"]]["objects"][r.target]["colour"]
+        assert colour in r.turns[0][1], (r.turns, colour)
+        assert r.meta["selfplay"]["roles"]["oracle"] == "the world's scripted user"
+    again = AskingEngine()
+    selfplay.play_chunk(again, None, pool, [0, 1, 2, 3], settings, {})
+    assert again.requests == engine.requests  # seeded by (seed, pool index, target): the same users
+    with pytest.raises(selfplay.SelfPlayError, match="--oracle_user: .*scene graph"):
+        selfplay.play_chunk(AskingEngine(), None, [dataclasses.replace(_pool_record(0), meta={})], [0], settings, {})
 
 
 def test_bad_pool_records_are_named_or_skipped_and_counted():

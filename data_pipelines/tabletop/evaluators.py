@@ -20,11 +20,11 @@ import numpy as np
 
 from data_pipelines.dialogue_meta import answer_kind
 from data_pipelines.tabletop.config import HRI_SUBSETS
-from data_pipelines.tabletop.vocab import DONT_UNDERSTAND, HELDOUT_STYLE, STYLES
+from data_pipelines.tabletop.vocab import DONT_UNDERSTAND, HELDOUT_STYLE, STYLES, TRAIN_STYLES
 
 NAME = "tabletop"
 __all__ = ["HELDOUT_STYLE", "HRI_SUBSETS", "NAME", "STYLES", "clue_breakdown", "deciding_clue", "excluding_turn",
-           "held_out", "scripted_users", "tabletop_metas", "user_entry", "wrong_objects"]
+           "held_out", "pool_users", "scripted_users", "tabletop_metas", "user_entry", "wrong_objects"]
 
 
 # -- games with the scripted user -------------------------------------------------------------------
@@ -45,6 +45,27 @@ def scripted_users(records: Sequence[Any], styles: Sequence[str | None], seed: i
         k = STYLES.index(s) + 1 if s else 0
         users += [SimulatedUser.from_record(r, rng=np.random.default_rng([seed, k, i]), style=s)
                   for i, r in enumerate(records)]
+    return users
+
+
+def pool_users(records: Sequence[Any], targets: Sequence[int], keys: Sequence[int], seed: int) -> list[Any]:
+    """One SimulatedUser per self-play game on an unlabeled pool record (`records[i]`'s object
+    `targets[i]`): it states its own request and answers truthfully, in a training style drawn per game
+    (the held-out style stays held out). Seeded by `default_rng([seed, keys[i], targets[i]])`, `keys` being
+    the games' stable pool indices, so a game's user does not depend on the chunking. Raises
+    SectionUnavailable when a record has no scene graph."""
+    from data_pipelines.tabletop.scene import scene_from_meta
+    from data_pipelines.tabletop.user import SimulatedUser
+    from sinvig_jax.evaluators import SectionUnavailable
+
+    users = []
+    for r, t, key in zip(records, targets, keys, strict=True):
+        if not (isinstance(r.meta, dict) and r.meta.get("scene")):
+            raise SectionUnavailable(f"the scripted user needs tabletop records with a scene graph in meta; "
+                                     f"pool record {r.name} has none")
+        rng = np.random.default_rng([int(seed), int(key), int(t)])
+        style = TRAIN_STYLES[int(rng.integers(len(TRAIN_STYLES)))]
+        users.append(SimulatedUser(scene_from_meta(r.meta), int(t), style, rng))
     return users
 
 

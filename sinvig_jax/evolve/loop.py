@@ -201,6 +201,7 @@ def run_selfplay(config, checkpoint: str, world: dict, out: str, k: int, hosts: 
     argv += ["--max_records", str(s.max_records)] if s.max_records else []
     argv += [] if s.caption else ["--no_caption"]
     argv += ["--answers_fit"] if s.get("answers_fit") else []
+    argv += ["--oracle_user"] if s.get("oracle_user") else []
     argv += ["--shard", str(hosts.index), "--num_shards", str(hosts.count)]
     selfplay.run(selfplay.build_parser().parse_args(argv))
     summary = _merged(out, hosts, lambda: selfplay.merge(out), selfplay.summarize_parts)
