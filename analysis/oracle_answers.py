@@ -18,8 +18,9 @@ Each kept game's image is a pool record of the tabletop world (its `image_id` na
 On the world's own val dialogues (truthful answers in five styles; `--split val` on val.arrayrecord)
 every checked answer agrees: the check itself reads the world's answers right.
 
-Per file: turns by question kind and their agreement, games whose every answer agrees, and a few
-disagreeing turns (question, model answer, truthful answer).
+Per file: turns by question kind and their agreement, games whose every answer agrees, games whose
+request alone singles out the target (the objects its words fit, by the scene graph: nothing left for
+the dialogue to do), and a few disagreeing turns (question, model answer, truthful answer).
 """
 
 from __future__ import annotations
@@ -92,14 +93,15 @@ def judge(scene, target: int, turns, request: str = "", request_desc: dict | Non
 def report(path: str, scenes: dict, examples: int) -> list[str]:
     turns = collections.Counter()
     agree = collections.Counter()
-    games = all_agree = no_turns = 0
+    games = all_agree = no_turns = unique = 0
     bad: list[dict] = []
     for r in read_records(path):
         meta = scenes.get(pool_id(r.image_id))
         if meta is None:
             raise SystemExit(f"error: {r.image_id} of {path} is not in the pool split (--data, --split)")
-        rows = judge(scene_from_meta({"scene": meta}), int(r.target), r.turns, r.request,
-                     (r.meta or {}).get("request_desc"))
+        scene, desc = scene_from_meta({"scene": meta}), (r.meta or {}).get("request_desc")
+        rows = judge(scene, int(r.target), r.turns, r.request, desc)
+        unique += request_candidates(scene, int(r.target), r.request, desc) == [int(r.target)]
         games += 1
         no_turns += not rows
         all_agree += bool(rows) and all(x["agree"] is not False and x["kind"] != "unparsed" for x in rows)
@@ -113,7 +115,8 @@ def report(path: str, scenes: dict, examples: int) -> list[str]:
     n = sum(turns.values())
     out = [f"## {path}", "", f"{games} kept games, {n} turns ({n / max(games, 1):.2f} a game); {no_turns} games "
            f"without a question; of the games with questions, every answer understood and none disagreeing in "
-           f"{all_agree} ({100 * all_agree / max(games - no_turns, 1):.1f}%)", "",
+           f"{all_agree} ({100 * all_agree / max(games - no_turns, 1):.1f}%); the request alone singles out the "
+           f"target (by the scene graph) in {unique} ({100 * unique / max(games, 1):.1f}%)", "",
            "| question | turns | answers that agree |", "|---|---:|---:|"]
     for key, k in turns.most_common():
         cell = "-" if key in ("unparsed", "open, unchecked") else f"{agree[key]} ({100 * agree[key] / k:.1f}%)"
