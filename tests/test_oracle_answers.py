@@ -17,6 +17,11 @@ def test_world_dialogues_agree_and_flipped_answers_do_not(tiny_world, tmp_path):
     checked = next(line for line in text.splitlines() if line.startswith("| all checked"))
     n, agree = checked.split("|")[2].strip(), checked.split("|")[3].split("(")[0].strip()
     assert int(n) > 0 and agree == n, text
+    # the request alone singles out the target exactly where the world's own candidate set is the target
+    recs = list(rec_lib.read_records(val))
+    unique = sum(list(r.meta["candidates0"]) == [r.target] for r in recs)
+    assert 0 < unique < len(recs)  # both kinds of request are there
+    assert f"singles out the target (by the scene graph) in {unique} ({100 * unique / len(recs):.1f}%)" in text, text
 
     pool = next(r for r in rec_lib.read_records(os.path.join(tiny_world["dir"], "unlabeled.arrayrecord"))
                 if len(r.boxes) >= 2)
