@@ -17,11 +17,9 @@ def test_world_dialogues_agree_and_flipped_answers_do_not(tiny_world, tmp_path):
     checked = next(line for line in text.splitlines() if line.startswith("| all checked"))
     n, agree = checked.split("|")[2].strip(), checked.split("|")[3].split("(")[0].strip()
     assert int(n) > 0 and agree == n, text
-    # the request alone singles out the target exactly where the world's own candidate set is the target
-    recs = list(rec_lib.read_records(val))
-    unique = sum(list(r.meta["candidates0"]) == [r.target] for r in recs)
-    assert 0 < unique < len(recs)  # both kinds of request are there
-    assert f"singles out the target (by the scene graph) in {unique} ({100 * unique / len(recs):.1f}%)" in text, text
+    # the world's dialogues start from requests that fit several objects: none singles out its target
+    assert all(len(r.meta["candidates0"]) > 1 for r in rec_lib.read_records(val))
+    assert "singles out the target (by the scene graph) in 0 (0.0%)" in text, text
 
     pool = next(r for r in rec_lib.read_records(os.path.join(tiny_world["dir"], "unlabeled.arrayrecord"))
                 if len(r.boxes) >= 2)
@@ -42,4 +40,6 @@ def test_world_dialogues_agree_and_flipped_answers_do_not(tiny_world, tmp_path):
     assert [r[0]["agree"] for r in rows] == [True, False] and rows[0][0]["kind"] == "yn"
     text = "\n".join(oa.report(str(tmp_path / "games.arrayrecord"), oa.pool_scenes(tiny_world["dir"], "unlabeled"), 2))
     assert "| yes / no | 2 | 1 (50.0%) |" in text and "| no. |" in text, text
+    unique = 2 * (sum(o.category == obj.category for o in scene.objects) == 1)  # "give me the <category>"
+    assert f"singles out the target (by the scene graph) in {unique} ({50.0 * unique:.1f}%)" in text, text
     assert oa.pool_id("unlabeled-000012-t3") == "unlabeled-000012" and oa.pool_id("val-000001") == "val-000001"
