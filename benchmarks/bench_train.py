@@ -31,6 +31,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
@@ -122,9 +123,31 @@ def build_arm(config, bs: int, enc_len: int, dec_len: int, compiler_options: dic
     cost = cost[0] if isinstance(cost, list) else cost
     state, metrics = compiled(state, batch, hp)  # warm-up
     jax.block_until_ready(metrics["loss"])
+    loops = uncounted_loop_flops(config, state.params)
     return {"step": compiled, "state": state, "batch": batch, "compile_s": compile_s, "devices": mesh.size, "hp": hp,
-            "flops": float(cost.get("flops", float("nan"))) * mesh.size, "times": [], "loss": float(metrics["loss"]),
-            "losses": [], "model": m, "bsharding": bsharding}
+            "flops": float(cost.get("flops", float("nan"))) * mesh.size + loops, "loop_flops": loops, "times": [],
+            "loss": float(metrics["loss"]), "losses": [], "model": m, "bsharding": bsharding}
+
+
+def uncounted_loop_flops(config, params) -> float:
+    """The FLOPs of a step that XLA's cost analysis leaves out: it counts a while loop's body once,
+    whatever its trip count, and Muon's Newton-Schulz iterations are such a loop (optax's `fori_loop`;
+    5 iterations counted as 1, about 2.1 of the tabletop step's 14.4 GFLOP). The body's count is the
+    optimizer update's at 1 iteration less its count at 0, each compiled alone on the params' shapes."""
+    c = config.optim
+    steps = int(c.get("muon_ns_steps", 5))
+    if c.name != "muon" or steps <= 1:
+        return 0.0
+    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params)
+
+    def count(ns: int) -> float:
+        o = ml_collections.ConfigDict(c.to_dict())
+        o.muon_ns_steps = ns
+        tx, _ = optim.make_optimizer(o, 1000)
+        cost = jax.jit(tx.update).lower(shapes, jax.eval_shape(tx.init, shapes), shapes).compile().cost_analysis()
+        return float((cost[0] if isinstance(cost, list) else cost).get("flops", 0.0))
+
+    return (steps - 1) * (count(1) - count(0))
 
 
 def step_parser(doc: str) -> argparse.ArgumentParser:
@@ -215,6 +238,10 @@ def main(argv=None) -> int:
               f"{achieved / 1e9:.1f} | {peak / 1e9:.1f} (n={n}) | {100 * achieved / peak:.1f}% | "
               f"{100 * base_per_example * bs / step_s / peak:.1f}% | {arm['loss']:.6f} |")
     print(f"config {a.config}; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}")
+    loops = {name: arm["loop_flops"] for name, arm in built.items() if arm["loop_flops"]}
+    if loops:
+        print("FLOPs include the loop iterations that XLA's count leaves out (Muon's Newton-Schulz, "
+              "uncounted_loop_flops): " + ", ".join(f"{k} {v / 1e9:.2f} GFLOP a step" for k, v in loops.items()))
     print("FLOPs from XLA's cost analysis of the compiled step (fwd+bwd); the peak is the median over the "
           "rounds of steps of each round's best jitted f32 n x n matmul (measured after the round; rounds' "
           f"best {max(peaks)[0] / 1e9:.1f}, worst {min(peaks)[0] / 1e9:.1f} GFLOP/s); first loss = the warm-up step's")

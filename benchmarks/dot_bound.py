@@ -94,11 +94,11 @@ def main(argv=None) -> int:
     for s, count, flops, lhs, rhs, dims in sorted(rows, reverse=True)[:a.top]:
         print(f"| {count} x {lhs} . {rhs} contracting {dims[0][0]}/{dims[0][1]} | {1e3 * s:.1f} | "
               f"{count * flops / 1e9:.2f} | {count * flops / s / 1e9:.1f} | {100 * count * flops / s / peak:.0f}% |")
-    step_flops = arm["flops"]
+    step_flops = arm["flops"] - arm["loop_flops"]  # as its dots are listed: a while loop's body once
     print(f"\nconfig {a.config} {' '.join(overrides)}; batch {arm['batch']['image'].shape[0]}, "
           f"{arm['batch']['enc_tokens'].shape[1]} / {arm['batch']['dec_inputs'].shape[1]}; XLA convolutions "
           f"left in the step: {convs}")
-    print(f"step: {1e3 * step_s:.1f} ms, {step_flops / 1e9:.2f} GFLOP (XLA's count), MFU "
+    print(f"step: {1e3 * step_s:.1f} ms, {step_flops / 1e9:.2f} GFLOP (XLA's count: a loop's body once), MFU "
           f"{100 * step_flops / step_s / peak:.1f}% of the f32 matmul peak {peak / 1e9:.1f} GFLOP/s (n={n})")
     print(f"its dots alone: {dot_flops / 1e9:.2f} GFLOP ({100 * dot_flops / step_flops:.0f}% of the step's) in "
           f"{1e3 * dot_s:.1f} ms at their shapes, {dot_flops / dot_s / 1e9:.1f} GFLOP/s = "

@@ -261,6 +261,21 @@ def test_muon_matrices_and_masked_decay():
         optim.make_optimizer(ml_collections.ConfigDict({**c.to_dict(), "name": "sgd"}), 10)
 
 
+def test_benchmarks_count_the_newton_schulz_iterations_that_xla_counts_once():
+    from benchmarks.bench_train import uncounted_loop_flops
+
+    ffn = {"wi": {"kernel": jnp.ones((16, 32))}, "wo": {"kernel": jnp.ones((32, 16))}}
+    params = {"encoder": {"layer_0": {"ffn": ffn}}, "token_embed": {"embedding": jnp.ones((10, 16))}}
+    c = common.base_config()
+    c.optim.name = "muon"
+    # per iteration and matrix (rows m <= cols n after Muon's transpose): X X^T, A A and B X, 4 m^2 n + 2 m^3
+    body = 2 * (4 * 16 ** 2 * 32 + 2 * 16 ** 3)
+    got = uncounted_loop_flops(c, params)
+    assert 0.95 * 4 * body < got < 1.1 * 4 * body  # 5 iterations, 4 of them left out of XLA's count
+    c.optim.name = "adamw"
+    assert uncounted_loop_flops(c, params) == 0.0
+
+
 def test_nonfinite_step_not_applied():
     config = tiny_config(data=1, fsdp=1)
     model = build_model(config.model)
