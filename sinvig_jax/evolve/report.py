@@ -155,7 +155,10 @@ def write(workdir: str, config) -> dict[str, Any]:
             + (f"with `{config.polish.llm}` (first {config.polish.max_games or 'all'} kept games)"
                if config.polish.enabled else "off (raw self-play dialogues)")
             + ("" if config.round.get("generated", True) else "; **no generated data** (the steps-only control: "
-               "each round trains on the other sources alone)") + ". Success rates in %.")
+               "each round trains on the other sources alone)")
+            + ("; in self-play the world's truthful scripted user states the requests and answers (an upper "
+               "bound, `selfplay.oracle_user`)" if config.selfplay.get("oracle_user", False) else "")
+            + ". Success rates in %.")
     data = {"workdir": workdir, "rounds": rows, "config": json.loads(config.to_json_best_effort())}
     chunked.write_json(os.path.join(workdir, "report.json"), data)
     md = os.path.join(workdir, "report.md")
