@@ -158,6 +158,8 @@ def write(workdir: str, config) -> dict[str, Any]:
                "each round trains on the other sources alone)")
             + ("; in self-play the world's truthful scripted user states the requests and answers (an upper "
                "bound, `selfplay.oracle_user`)" if config.selfplay.get("oracle_user", False) else "")
+            + (f"; the rounds train with {', '.join(rates)}" if (rates := [
+                f"`{o}`" for o in config.round.overrides if str(o).startswith("optim.")]) else "")
             + ". Success rates in %.")
     data = {"workdir": workdir, "rounds": rows, "config": json.loads(config.to_json_best_effort())}
     chunked.write_json(os.path.join(workdir, "report.json"), data)
