@@ -9,7 +9,8 @@ Ablations are overrides (launch/evolve_ablations.sh): `--config.polish.enabled=F
 dialogues), `--config.data_mode=HO` (dialogue data only, no referring / detection / caption data),
 `--config.round.generated=False` (the steps-only control: the rounds' training without their data),
 `--config.selfplay.answers_fit=True` (drop games whose answers miss their questions' alternatives),
-`--config.selfplay.oracle_user=True` (an upper bound: the world's truthful user plays the Oracle in self-play).
+`--config.selfplay.oracle_user=True` (an upper bound: the world's truthful user plays the Oracle in self-play),
+`--config.selfplay.dialogue_needed=True` (keep only the games that the request alone would not have won).
 """
 
 import ml_collections
@@ -54,6 +55,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # beyond the paper, an upper bound of the loop: the world's truthful scripted user (the pool's scene
     # graphs) states the requests and answers in self-play instead of R(k-1)'s Oracle
     c.selfplay.oracle_user = False
+    # beyond the paper: keep a hit game only if it has a turn and R(k-1)'s Guesser on the request alone
+    # misses (in 71% of R1's kept games the request alone grounds the target: they teach no answer)
+    c.selfplay.dialogue_needed = False
 
     c.polish = ml_collections.ConfigDict()
     c.polish.enabled = True

@@ -12,7 +12,8 @@ The last round's model plays every role on each pool image (boxes only, no reque
 target is drawn among the image's boxes, the Oracle states a request for it, the stop predictor, the
 Questioner and the Oracle take turns, and the Guesser grounds the final box (`selfplay_engine`). A game
 is kept when that box hits the target (IoU > `--min_iou`, the paper's 0.5), and with `--answers_fit`
-(beyond the paper) when each answer takes one of the alternatives its question offers, with the
+(beyond the paper) when each answer takes one of the alternatives its question offers, and with
+`--dialogue_needed` (beyond the paper) only when the Guesser on the request alone would miss, with the
 image's caption by the same model (`--no_caption` to skip). `--oracle_user` (beyond the paper, an
 upper bound of the loop) has the world's truthful scripted user state the request and answer instead
 of the model's Oracle: what a perfect Oracle would give the next round. Kept games are Records
@@ -64,6 +65,7 @@ from data_pipelines import records as rec_lib
 from data_pipelines._common import MISSING_IMAGE
 from sinvig_jax import chunked, cli
 from sinvig_jax.answer_words import answer_fits
+from sinvig_jax.boxes import box_iou
 from sinvig_jax.checkpoint import WEIGHTS
 
 log = logging.getLogger("sinvig_jax.selfplay")
@@ -146,6 +148,13 @@ def play_chunk(engine, captioner, pool: Sequence[rec_lib.Record], indices: Seque
         hits = len(kept)
         kept = [(r, o) for r, o in kept if all(answer_fits(q, a) for q, a in r.turns)]
         counts["unfit_answers"] = hits - len(kept)
+    if settings.get("dialogue_needed") and kept:  # the Guesser on the request alone must miss
+        hits = len(kept)
+        alone = engine.guesser.ground_batch([o[2] for _, o in kept], [r.request for r, _ in kept],
+                                            [[] for _ in kept])
+        ious = box_iou(np.asarray(alone, np.float32), np.stack([np.asarray(r.target_box, np.float32) for r, _ in kept]))
+        kept = [k for k, iou in zip(kept, ious, strict=True) if k[0].num_turns and iou <= settings["min_iou"]]
+        counts["dialogue_not_needed"] = hits - len(kept)
     captions: dict[int, str] = {}
     if kept and captioner is not None:
         first = {i: image for _, (_, i, image) in kept}  # one caption per image with a kept game
@@ -284,6 +293,8 @@ def _run(args, pool: pools.Pool) -> dict[str, Any]:
                 "games_per_image": args.games_per_image, "min_iou": args.min_iou, "skip_invalid": args.skip_invalid}
     if args.answers_fit:  # in the run's identity only when on: earlier runs resume as they were
         settings["answers_fit"] = True
+    if args.dialogue_needed:
+        settings["dialogue_needed"] = True
     if args.oracle_user:
         settings["oracle_user"] = True
         roles["oracle"] = "the world's scripted user"
@@ -385,6 +396,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--answers_fit", action="store_true",
                    help="keep a hit game only if each answer takes one of the alternatives its question offers "
                         "('top or bottom?' answered 'the one on the right.' drops it; answer_words.answer_fits)")
+    p.add_argument("--dialogue_needed", action="store_true",
+                   help="beyond the paper: keep a hit game only if it has a turn and the Guesser, given its request "
+                        "alone, misses the target (games the request already grounds teach nothing about answers)")
     p.add_argument("--oracle_user", action="store_true",
                    help="beyond the paper, an upper bound: the pool's world's truthful scripted user (the pool "
                         "records' scene graphs) states each request and answers in place of the model's Oracle")

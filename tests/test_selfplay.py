@@ -112,6 +112,38 @@ def test_answers_fit_drops_hit_games_whose_answers_miss_the_question():
     assert len(kept) == 4 and "unfit_answers" not in counts
 
 
+def test_dialogue_needed_keeps_the_hit_games_that_the_request_alone_misses():
+    class Guesser:  # on the request alone: on target for pool images 0 and 1, off it for 2 and 3
+        def __init__(self):
+            self.calls = []
+
+        def ground_batch(self, images, requests, turns):
+            self.calls.append((len(images), turns))
+            return np.stack([np.asarray(self.targets[r], np.float32) if r.split("/")[0] in ("pool-0", "pool-1")
+                             else np.asarray([20, 14, 31, 23], np.float32) for r in requests])
+
+    class Engine(FakeEngine):
+        def play(self, games):
+            out = super().play(games)
+            for r, g in zip(out, games, strict=True):  # every game hits; pool image 3 asked nothing
+                r.box, r.iou, r.target_box = np.asarray(g.target_box, np.float32), 1.0, g.target_box
+                r.request = f"{g.image_id}/{g.target_index}"
+                self.guesser.targets[r.request] = g.target_box
+                if g.image_id == "pool-3":
+                    r.turns, r.num_turns = [], 0
+            return out
+
+    engine = Engine()
+    engine.guesser = Guesser()
+    engine.guesser.targets = {}
+    pool = [_pool_record(i) for i in range(4)]
+    kept, counts = selfplay.play_chunk(engine, None, pool, [0, 1, 2, 3], {**SETTINGS, "dialogue_needed": True}, {})
+    assert sorted(r.meta["pool"]["index"] for r in kept) == [2, 2] and counts["dialogue_not_needed"] == 6
+    assert engine.guesser.calls == [(8, [[]] * 8)]  # one batched call, every game without its dialogue
+    kept, counts = selfplay.play_chunk(engine, None, pool, [0, 1, 2, 3], SETTINGS, {})  # off: every hit
+    assert len(kept) == 8 and "dialogue_not_needed" not in counts
+
+
 def test_oracle_user_has_the_worlds_truthful_user_state_requests_and_answer(tiny_world):
     class AskingEngine(FakeEngine):
         def play(self, games, answer_fn=None):  # asks each game one question and keeps the user's answers

@@ -202,6 +202,7 @@ def run_selfplay(config, checkpoint: str, world: dict, out: str, k: int, hosts: 
     argv += [] if s.caption else ["--no_caption"]
     argv += ["--answers_fit"] if s.get("answers_fit") else []
     argv += ["--oracle_user"] if s.get("oracle_user") else []
+    argv += ["--dialogue_needed"] if s.get("dialogue_needed") else []
     argv += ["--shard", str(hosts.index), "--num_shards", str(hosts.count)]
     selfplay.run(selfplay.build_parser().parse_args(argv))
     summary = _merged(out, hosts, lambda: selfplay.merge(out), selfplay.summarize_parts)
