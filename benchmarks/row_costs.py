@@ -6,9 +6,10 @@ The service's actions are role calls on cached image features: the stop predicto
 (a question) or the Guesser (a box). On a machine whose rows cost the same in a batch as alone, batching
 cannot raise throughput much whatever the batcher does; this measures that cost per row. Every program
 is compiled first (`Agent.warm_up`), then each (role, batch, text length) call is timed `--repeats`
-times, the calls interleaved round by round; the table gives the median ms a call and a row. The last
-lines give an action's model time a row (stop + question, stop + box) at batch 1 and at the cheapest
-bucket, and their ratio: the most that batching can gain on the model's share of an action here.
+times, the calls interleaved round by round; the tables give the median ms a call and a row, wall and
+CPU (the process's, every thread). The last lines give an action's model time a row (stop + question,
+stop + box) at batch 1 and at the cheapest bucket, and their ratio: with every core already busy (the
+service's workers), the CPU ratio is the most that batching can gain on the model's share of an action.
 """
 
 from __future__ import annotations
@@ -40,14 +41,16 @@ def measure(agent, batches, lengths, repeats: int) -> dict[tuple[str, int, int],
     inputs = {(b, n): (ImageFeatures(jnp.repeat(one, b, 0)), jnp.ones((b, n), jnp.int32))
               for b in batches for n in lengths}
     times: dict[tuple[str, int, int], list[float]] = {(r, b, n): [] for r in calls for b, n in inputs}
+    cpu: dict[tuple[str, int, int], list[float]] = {k: [] for k in times}
     for (r, b, n) in times:  # once more each, outside the timing
         jax.block_until_ready(calls[r](*inputs[b, n]))
     for _ in range(repeats):
         for (r, b, n), ts in times.items():
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             jax.block_until_ready(calls[r](*inputs[b, n]))
             ts.append(time.perf_counter() - t)
-    return {k: float(np.median(v)) for k, v in times.items()}
+            cpu[r, b, n].append(time.process_time() - c)
+    return {k: float(np.median(v)) for k, v in times.items()}, {k: float(np.median(v)) for k, v in cpu.items()}
 
 
 def main(argv=None) -> int:
@@ -68,23 +71,28 @@ def main(argv=None) -> int:
     print(f"# row_costs on {platform.node()} ({os.cpu_count()} CPUs, load {load[0]:.2f}), {time.strftime('%Y-%m-%d')}, "
           f"{commit or 'no git'}; {a.checkpoint}, beam {agent.beam_size}, "
           f"median of {a.repeats}")
-    t = measure(agent, a.batches, lengths, a.repeats)
-    print("\n| role | text | " + " | ".join(f"b{b}: ms (a row)" for b in a.batches) + " |")
-    print("|---|---|" + "---|" * len(a.batches))
-    for r in ("stop", "ask", "ground"):
-        for n in lengths:
-            print(f"| {r} | {n} | " + " | ".join(f"{1e3 * t[r, b, n]:.2f} ({1e3 * t[r, b, n] / b:.2f})"
-                                                 for b in a.batches) + " |")
+    wall, cpu = measure(agent, a.batches, lengths, a.repeats)
+    for title, t in (("wall", wall), ("CPU (every thread of the process)", cpu)):
+        print(f"\n{title}: | role | text | " + " | ".join(f"b{b}: ms (a row)" for b in a.batches) + " |")
+        print("|---|---|" + "---|" * len(a.batches))
+        for r in ("stop", "ask", "ground"):
+            for n in lengths:
+                print(f"| {r} | {n} | " + " | ".join(f"{1e3 * t[r, b, n]:.2f} ({1e3 * t[r, b, n] / b:.2f})"
+                                                     for b in a.batches) + " |")
     print()
     for n in lengths:
         for name, second in (("stop + question", "ask"), ("stop + box", "ground")):
-            row = {b: (t["stop", b, n] + t[second, b, n]) / b for b in a.batches}
-            best = min(row, key=row.get)
-            print(f"- {name}, text {n}: {1e3 * row[1]:.2f} ms a row at batch 1, {1e3 * row[best]:.2f} at batch "
-                  f"{best}: batching saves at most {row[1] / row[best]:.2f}x of the model's time an action")
+            for title, t in (("wall", wall), ("CPU", cpu)):
+                row = {b: (t["stop", b, n] + t[second, b, n]) / b for b in a.batches}
+                best = min(row, key=row.get)
+                print(f"- {name}, text {n}, {title}: {1e3 * row[1]:.2f} ms a row at batch 1, {1e3 * row[best]:.2f} "
+                      f"at batch {best}: {row[1] / row[best]:.2f}x")
+    print("Wall time a row falls with the batch partly because a larger call spreads over the cores; CPU time a "
+          "row is what bounds a server whose workers already keep every core busy.")
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({f"{r}/{b}/{n}": v for (r, b, n), v in t.items()}, f, indent=1)
+            json.dump({f"{title}/{r}/{b}/{n}": v for title, t in (("wall", wall), ("cpu", cpu))
+                       for (r, b, n), v in t.items()}, f, indent=1)
     return 0
 
 
