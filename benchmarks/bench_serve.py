@@ -9,6 +9,8 @@ play closed-loop dialogues over HTTP: start a session on a test-split image with
 answer each question with the tabletop world's simulated user (rebuilt from the record, so answers are
 truthful and dialogues as long as the model makes them), delete the session after the box. An action
 is one reply of the agent (a session start or an answer); its latency is the client's wall time.
+The client threads run in this process (--client_modes thread: they share the server's interpreter
+lock) or in one spawned process beside it (process: as a robot's client would be); a list A/Bs them.
 
 Per arm (batching on: --max_batch, --max_wait_ms, each role call split into the bucketed calls the
 warm-up's timings make cheapest; pad: the same, each role call padded to one bucket; off: max_batch
@@ -34,6 +36,7 @@ import time
 import numpy as np
 
 ARMS = ("on", "pad", "off")
+MODES = ("thread", "process")
 
 
 def parse_args(argv=None):
@@ -51,6 +54,8 @@ def parse_args(argv=None):
     p.add_argument("--actions", type=int, default=300, help="actions per (arm, clients) run")
     p.add_argument("--max_seconds", type=float, default=240.0, help="time bound per run")
     p.add_argument("--workers", default="2", help="model-worker threads per service, a list runs each arm at each")
+    p.add_argument("--client_modes", default="thread", help="where the client threads run: thread (in the "
+                   "server's process) or process (one spawned process); a list runs each arm in each")
     p.add_argument("--repeats", type=int, default=1, help="run the arms this many times, interleaved (A/B against "
                    "a machine whose pace drifts); the table pools the repeats")
     p.add_argument("--max_batch", type=int, default=64)
@@ -164,6 +169,35 @@ def run_load(url: str, dialogues, clients: int, actions: int, max_seconds: float
             "latencies_ms": [round(x * 1000, 3) for x in latencies], "batch_sizes": batch_sizes}
 
 
+_CHILD_DIALOGUES: list = []
+
+
+def _child_init(data: str, split: str, images: int) -> None:
+    """Initializer of the client process: its own copy of the dialogues."""
+    _CHILD_DIALOGUES[:] = load_dialogues(argparse.Namespace(data=data, split=split, images=images))
+
+
+def _child_run(url: str, clients: int, actions: int, max_seconds: float, seed: int = 0) -> dict:
+    return run_load(url, _CHILD_DIALOGUES, clients, actions, max_seconds, seed=seed)
+
+
+class ClientProcess:
+    """The load generator in one spawned process (started once, reused by every run)."""
+
+    def __init__(self, a):
+        import multiprocessing
+
+        self.pool = concurrent.futures.ProcessPoolExecutor(
+            1, mp_context=multiprocessing.get_context("spawn"), initializer=_child_init,
+            initargs=(a.data, a.split, a.images))
+
+    def run(self, url: str, clients: int, actions: int, max_seconds: float, seed: int = 0) -> dict:
+        return self.pool.submit(_child_run, url, clients, actions, max_seconds, seed).result()
+
+    def close(self) -> None:
+        self.pool.shutdown()
+
+
 def pooled(runs: list[dict]) -> dict:
     """One (arm, workers, clients) cell over its repeated runs: actions over seconds, pooled latencies."""
     lat = [x for r in runs for x in r["latencies_ms"]]
@@ -233,37 +267,46 @@ def main(argv=None) -> int:
 
     clients = [int(c) for c in a.clients.split(",")]
     workers = [int(w) for w in a.workers.split(",")]
-    unknown = [arm for arm in a.arms.split(",") if arm not in ARMS]
+    modes = a.client_modes.split(",")
+    unknown = [arm for arm in a.arms.split(",") if arm not in ARMS] + [m for m in modes if m not in MODES]
     if unknown:
-        sys.exit(f"error: unknown arms {unknown}: use {', '.join(ARMS)}")
-    for w, arm in [(w, arm) for _ in range(a.repeats) for w in workers for arm in a.arms.split(",")]:
+        sys.exit(f"error: unknown arms or client modes {unknown}: use {', '.join(ARMS)}; {', '.join(MODES)}")
+    child = ClientProcess(a) if "process" in modes else None
+    cells = [(w, arm, m) for _ in range(a.repeats) for m in modes for w in workers for arm in a.arms.split(",")]
+    for w, arm, mode in cells:
         kw = ({"max_batch": a.max_batch, "max_wait_ms": a.max_wait_ms, "split": arm == "on"} if arm != "off"
               else {"max_batch": 1, "max_wait_ms": 0.0})
+        load_fn = child.run if mode == "process" else (lambda url, *args, **kw: run_load(url, dialogues, *args, **kw))
         batcher = Batcher(agent, warmup="none", max_queue=4096, timings=timings, workers=w, **kw).start()
         batcher.ready.wait()
         with ServerThread(create_app(batcher, Limits(request_timeout_s=300.0))) as srv:
-            run_load(srv.url, dialogues, 2, 8, 60.0, seed=99)  # untimed: connections, threads, first batches
+            load_fn(srv.url, 2, 8, 60.0, seed=99)  # untimed: connections, threads, first batches
             for n in clients:
-                r = run_load(srv.url, dialogues, n, a.actions, a.max_seconds)
-                r.update(batching=arm, workers=w)
+                r = load_fn(srv.url, n, a.actions, a.max_seconds)
+                r.update(batching=arm, workers=w, clients_in=mode)
                 result["runs"].append(r)
-                print(f"workers {w} batching {arm:3s} clients {n:3d}: {r['actions']} actions in "
+                print(f"workers {w} batching {arm:3s} clients {n:3d} ({mode}): {r['actions']} actions in "
                       f"{r['seconds']:.1f} s = {r['actions_per_s']:.1f}/s, p50 {r['p50_ms']:.0f} ms, p99 "
                       f"{r['p99_ms']:.0f} ms, mean batch {r['mean_batch']:.1f}, errors {r['errors']} "
                       f"{r['error_kinds'] or ''}", flush=True)
         batcher.stop()
+    if child:
+        child.close()
 
-    repeats: dict[tuple, list[dict]] = {}  # (arm, workers, clients) -> its runs
+    repeats: dict[tuple, list[dict]] = {}  # (arm, workers, client mode, clients) -> its runs
     for r in result["runs"]:
-        repeats.setdefault((r["batching"], r["workers"], r["clients"]), []).append(r)
+        repeats.setdefault((r["batching"], r["workers"], r["clients_in"], r["clients"]), []).append(r)
     rows = {k: pooled(v) for k, v in repeats.items()}
-    result["table"] = [dict(zip(("batching", "workers", "clients"), k, strict=True), **v) for k, v in rows.items()]
-    arms = [(arm, w) for w in workers for arm in ARMS if (arm, w, clients[0]) in rows]
-    name = {k: f"{k[0]}" + (f" x{k[1]}" if len(workers) > 1 else "") for k in arms}
-    ratios = [(k, ("off", k[1])) for k in arms if k[0] != "off" and ("off", k[1]) in arms]
+    result["table"] = [dict(zip(("batching", "workers", "clients_in", "clients"), k, strict=True), **v)
+                       for k, v in rows.items()]
+    arms = [(arm, w, m) for m in modes for w in workers for arm in ARMS if (arm, w, m, clients[0]) in rows]
+    name = {k: f"{k[0]}" + (f" x{k[1]}" if len(workers) > 1 else "") + (f" ({k[2]})" if len(modes) > 1 else "")
+            for k in arms}
+    ratios = [(k, ("off", k[1], k[2])) for k in arms if k[0] != "off" and ("off", k[1], k[2]) in arms]
     head = ["clients"] + [f"{name[k]}: actions/s | p50 / p99 ms | mean batch" for k in arms]
     head += [f"{name[k]} / {name[o]}" for k, o in ratios]
-    print(f"\n{'workers ' + a.workers if len(workers) == 1 else 'arm xN: N model workers'}\n")
+    print(f"\n{'workers ' + a.workers if len(workers) == 1 else 'arm xN: N model workers'}; clients in "
+          f"{a.client_modes}\n")
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * (1 + 3 * len(arms) + len(ratios)))
     for n in clients:
