@@ -3,8 +3,10 @@
     python -m benchmarks.row_costs --checkpoint workdirs/tabletop_r0 [--text_lengths 32,48] [--repeats 15]
 
 The service's actions are role calls on cached image features: the stop predictor, then the Questioner
-(a question) or the Guesser (a box). On a machine whose rows cost the same in a batch as alone, batching
-cannot raise throughput much whatever the batcher does; this measures that cost per row. Every program
+(a question) or the Guesser (a box); a session's first action also encodes its image (`image`: the
+image's preprocessing and the ResNet, once a session). On a machine whose rows cost the same in a batch
+as alone, batching cannot raise throughput much whatever the batcher does; this measures that cost per
+row. Every program
 is compiled first (`Agent.warm_up`), then each (role, batch, text length) call is timed `--repeats`
 times, the calls interleaved round by round; the tables give the median ms a call and a row, wall and
 CPU (the process's, every thread). The last lines give an action's model time a row (stop + question,
@@ -41,6 +43,10 @@ def measure(agent, batches, lengths, repeats: int) -> dict[tuple[str, int, int],
     inputs = {(b, n): (ImageFeatures(jnp.repeat(one, b, 0)), jnp.ones((b, n), jnp.int32))
               for b in batches for n in lengths}
     times: dict[tuple[str, int, int], list[float]] = {(r, b, n): [] for r in calls for b, n in inputs}
+    images = {b: [gray] * b for b in batches}
+    calls["image"] = lambda f, e: agent.image_features(images[len(f)]).feats  # f: any b rows; e unused
+    times.update({("image", b, 0): [] for b in batches})
+    inputs.update({(b, 0): inputs[b, lengths[0]] for b in batches})
     cpu: dict[tuple[str, int, int], list[float]] = {k: [] for k in times}
     for (r, b, n) in times:  # once more each, outside the timing
         jax.block_until_ready(calls[r](*inputs[b, n]))
@@ -75,8 +81,8 @@ def main(argv=None) -> int:
     for title, t in (("wall", wall), ("CPU (every thread of the process)", cpu)):
         print(f"\n{title}: | role | text | " + " | ".join(f"b{b}: ms (a row)" for b in a.batches) + " |")
         print("|---|---|" + "---|" * len(a.batches))
-        for r in ("stop", "ask", "ground"):
-            for n in lengths:
+        for r, ns in (("image", [0]), ("stop", lengths), ("ask", lengths), ("ground", lengths)):
+            for n in ns:
                 print(f"| {r} | {n} | " + " | ".join(f"{1e3 * t[r, b, n]:.2f} ({1e3 * t[r, b, n] / b:.2f})"
                                                      for b in a.batches) + " |")
     print()
@@ -87,6 +93,11 @@ def main(argv=None) -> int:
                 best = min(row, key=row.get)
                 print(f"- {name}, text {n}, {title}: {1e3 * row[1]:.2f} ms a row at batch 1, {1e3 * row[best]:.2f} "
                       f"at batch {best}: {row[1] / row[best]:.2f}x")
+        for title, t in (("wall", wall), ("CPU", cpu)):
+            row = {b: (t["image", b, 0] + t["stop", b, n] + t["ask", b, n]) / b for b in a.batches}
+            best = min(row, key=row.get)
+            print(f"- a session's start (image + stop + question), text {n}, {title}: {1e3 * row[1]:.2f} ms a row at "
+                  f"batch 1, {1e3 * row[best]:.2f} at batch {best}: {row[1] / row[best]:.2f}x")
     print("Wall time a row falls with the batch partly because a larger call spreads over the cores; CPU time a "
           "row is what bounds a server whose workers already keep every core busy.")
     if a.json:
