@@ -7,7 +7,8 @@ Every host runs the same command on shared storage (launch/multihost.sh sets the
       --config.r0_checkpoint=/shared/sinvig_r0 \\
       --config.polish.llm=openai:Qwen2.5-72B-Instruct@http://llm-server:8000/v1
 
-Each host plays and polishes its shard of the pool (`selfplay --shard`, `polish --shard`); every host
+Each host plays and polishes its shard of the pool (`selfplay --shard`, `polish --shard`), every
+accelerator of the host sharing each self-play call's rows (`selfplay --devices all`); every host
 trains (FSDP over all devices); host 0 merges, mixes and evaluates. The records come from
 `python -m data_pipelines.convert ...` (docs/DATASETS.md): `config.world` holds invig_*, guesswhat_*,
 refcoco_*, visdial_* and the pool `<selfplay.split>.arrayrecord`.
@@ -37,6 +38,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.selfplay.split = "pool_sa1b_openimages"  # records of the unlabeled pool (boxes, no request)
     c.selfplay.games_per_image = 1
     c.selfplay.chunk = 1024
+    c.selfplay.devices = "all"  # every accelerator of a host plays: each call's rows split over them
 
     c.polish.llm = "openai:Qwen2.5-72B-Instruct@http://127.0.0.1:8000/v1"
     c.polish.max_games = 0  # every kept game

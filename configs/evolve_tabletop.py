@@ -58,6 +58,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # beyond the paper: keep a hit game only if it has a turn and R(k-1)'s Guesser on the request alone
     # misses (in 71% of R1's kept games the request alone grounds the target: they teach no answer)
     c.selfplay.dialogue_needed = False
+    c.selfplay.devices = "1"  # local devices sharing each self-play call's rows ('all': a host's accelerators)
 
     c.polish = ml_collections.ConfigDict()
     c.polish.enabled = True

@@ -287,23 +287,56 @@ def shared_role_model(model_config, tokenizer: tk.Tokenizer) -> RoleModel:
 
 # --------------------------------------------------------------------------------------------------
 # The agent
+def local_devices(devices: Sequence[Any] | int | str | None = None) -> list:
+    """The devices an Agent's calls run on: None or 1 the default device, 'all' every device of this
+    process (a host's accelerators), N the first N of them, or a list of jax devices."""
+    if devices is None:
+        return [jax.devices()[0]]
+    if isinstance(devices, str):
+        if devices == "all":
+            return list(jax.local_devices())
+        if not devices.isdigit():
+            raise ValueError(f"devices {devices!r}: expected 'all', a count or a list of devices")
+        devices = int(devices)
+    if isinstance(devices, int):
+        have = jax.local_devices()
+        if not 1 <= devices <= len(have):
+            raise ValueError(f"devices {devices}: this process has {len(have)} local devices")
+        return list(have[:devices])
+    out = list(devices)
+    if not out:
+        raise ValueError("devices: an empty list")
+    return out
+
+
 # --------------------------------------------------------------------------------------------------
 class Agent:
     """Every role of one model, batched. Construct with `Agent.load(checkpoint_dir)` or directly from
     (config, variables, tokenizer); decoding options default to `config.decode` and can be overridden.
-    Text roles never emit ids beyond the tokenizer (a model's vocab may be padded past it)."""
+    Text roles never emit ids beyond the tokenizer (a model's vocab may be padded past it).
+    `devices` (`local_devices`: a count, 'all' or a list): more than one puts the weights on each and
+    splits every call's rows over them (data parallel), as self-play on a host's accelerators does."""
 
     def __init__(self, config, variables: Any, tokenizer: tk.Tokenizer, *, beam_size: int | None = None,
                  stop_threshold: float | None = None, max_turns: int | None = None,
                  max_text_len: int | None = None, max_batch: int = 64, enc_buckets: Sequence[int] | None = None,
-                 batch_buckets: Sequence[int] | None = None, name: str = ""):
+                 batch_buckets: Sequence[int] | None = None, name: str = "",
+                 devices: Sequence[Any] | int | str | None = None):
         if tokenizer.vocab_size > config.model.vocab_size:
             raise AgentInputError(f"tokenizer has {tokenizer.vocab_size} ids but the model only "
                                   f"{config.model.vocab_size}: wrong tokenizer for this checkpoint?")
         self.config = config
         self.tokenizer = tokenizer
         self.name = name
-        self.variables = jax.tree.map(jnp.asarray, variables)  # on the device once, not per call
+        self.devices = local_devices(devices)
+        self._rows = self._replicated = None
+        if len(self.devices) > 1:  # data parallel: weights on every device, each call's rows split over them
+            mesh = jax.sharding.Mesh(np.asarray(self.devices), ("data",))
+            self._rows = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+            self._replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+            self.variables = jax.device_put(variables, self._replicated)
+        else:
+            self.variables = jax.tree.map(jnp.asarray, variables)  # on the device once, not per call
         self.role = shared_role_model(config.model, tokenizer)
         decode = dict(DEFAULT_DECODE, **(config.get("decode") or {}))
         self.beam_size = int(beam_size if beam_size is not None else decode["beam_size"])
@@ -318,9 +351,23 @@ class Agent:
         self.batch_buckets = tuple(sorted(batch_buckets)) if batch_buckets else power_of_two_buckets(self.max_batch)
         if self.batch_buckets[-1] != self.max_batch:
             raise ValueError(f"batch_buckets {self.batch_buckets} must end at max_batch {self.max_batch}")
+        if self.max_batch % len(self.devices):
+            raise ValueError(f"max_batch {self.max_batch} must be a multiple of the {len(self.devices)} devices "
+                             "that share each call's rows")
         self.enc_buckets = tuple(sorted(enc_buckets)) if enc_buckets else length_buckets(self.max_enc_len)
         if self.enc_buckets[-1] != self.max_enc_len:
             raise ValueError(f"enc_buckets {self.enc_buckets} must end at max_enc_text_len {self.max_enc_len}")
+
+    def place(self, rows: Any) -> jax.Array:
+        """A call's input (leading axis = rows) on this agent's devices: split over them when they divide
+        its rows, else whole on each (a call smaller than the device count); one device: as given."""
+        if self._rows is None:
+            return jnp.asarray(rows)
+        sharding = self._rows if rows.shape[0] % len(self.devices) == 0 else self._replicated
+        return jax.device_put(rows, sharding)
+
+    def _placed(self, features: ImageFeatures) -> ImageFeatures:
+        return features if self._rows is None else ImageFeatures(self.place(features.feats))
 
     @classmethod
     def load(cls, checkpoint_dir: str, *, tokenizer_path: str | None = None, which: str = "latest",
@@ -398,11 +445,12 @@ class Agent:
         programs = 0
         for b in batches:
             feats = timed(("image", b, 0), lambda b=b: self.image_features([gray] * b), lambda f: f.feats)
+            feats = self._placed(feats)  # as `_run` passes them
             programs += 1
             for n in lengths:
                 tokens = np.zeros((b, n), np.int32)
                 tokens[:, :4] = tk.BOS_ID  # a few real positions, the rest padding (as a short prompt)
-                enc = jnp.asarray(tokens)
+                enc = self.place(tokens)
                 for r in roles:
                     timed((r, b, n), lambda r=r, feats=feats, enc=enc: calls[r](feats, enc))
                     programs += 1
@@ -422,7 +470,7 @@ class Agent:
             n, b = len(chunk), bucket(len(chunk), self.batch_buckets)
             # padding rows repeat the first image (valid inputs, dropped)
             pixels = np.stack([chunk[i if i < n else 0].pixels(self.image_size) for i in range(b)])
-            feats = self.role.image_features(self.variables, jnp.asarray(pixels))
+            feats = self.role.image_features(self.variables, self.place(pixels))
             parts.append(feats.take(np.arange(n)))
         return ImageFeatures.concatenate(parts)
 
@@ -445,7 +493,7 @@ class Agent:
             for i, r in enumerate(rows):
                 tokens[i, :len(enc[r])] = enc[r]
             feats = self.image_features([images[r] for r in rows]) if features is None else features.take(rows)
-            result = fn(feats, jnp.asarray(tokens))
+            result = fn(self._placed(feats), self.place(tokens))
             result = result if isinstance(result, tuple) else (result,)
             outs.append([np.asarray(r)[:n] for r in result])
         return [np.concatenate(parts) for parts in zip(*outs, strict=True)]

@@ -235,7 +235,7 @@ def load_roles(args) -> tuple[dict[str, Any], dict[str, str]]:
     loaded: dict[str, Any] = {}
     for d in dict.fromkeys(dirs.values()):
         loaded[d] = Agent.load(d, tokenizer_path=args.tokenizer, weights=args.weights, max_batch=args.max_batch,
-                               **options)
+                               devices=args.devices, **options)
     agents = {r: loaded[d] for r, d in dirs.items()}
     return agents, {r: a.name for r, a in agents.items()}
 
@@ -407,6 +407,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shard", type=int, default=0, help="this host's shard (e.g. its process index)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max_batch", type=int, default=64, help="rows per model call")
+    p.add_argument("--devices", default="1",
+                   help="this process's devices that share each model call's rows (data parallel, the weights on "
+                        "each): a count or 'all' (a host's accelerators); --max_batch must be a multiple of it")
     p.add_argument("--beam_size", type=int, default=None)
     p.add_argument("--max_turns", type=int, default=None)
     p.add_argument("--stop_threshold", type=float, default=None)

@@ -7,6 +7,7 @@ import io
 import json
 import types
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -194,6 +195,36 @@ def test_roles_from_different_checkpoints(agents):
         differs += [b.ask(g.image, r.request, []) != q, a.answer(g.image, r.request, [], q, g.target_box) != ans,
                     not np.array_equal(a.ground(g.image, r.request, r.turns), r.box)]
     assert any(differs)  # the two models really play differently, so the wiring checks above mean something
+
+
+def test_games_split_over_devices_equal_one_device(agents, tiny_inference_init, tokenizer, monkeypatch):
+    """`devices=2` (data parallel: the weights on both, each call's rows split over them, a 1-row call
+    whole on each) plays the same games as one device; a device count that does not divide the batch
+    or exceeds the host's is refused."""
+    a, _ = agents
+    config, init = tiny_inference_init
+    two = Agent(config, init(0), tokenizer, name="A2", devices=2, **OPTIONS)
+    assert {d for leaf in jax.tree.leaves(two.variables) for d in leaf.devices()} == set(jax.devices()[:2])
+    split = []
+    orig = two.role.stop_prob
+
+    def stop_prob(v, i, e):  # on the RoleModel both agents share: notes two's calls
+        if len(e.sharding.device_set) == 2:
+            split.append((e.shape[0], e.sharding.is_fully_replicated))
+        return orig(v, i, e)
+
+    monkeypatch.setattr(two.role, "stop_prob", stop_prob)
+    games = make_games()[:2]
+    for r1, r2 in zip(SelfPlayEngine(a, max_turns=0).play(games), SelfPlayEngine(two, max_turns=0).play(games),
+                      strict=True):
+        _same(r1, r2, rtol=1e-5)
+    assert two.stop(games[1].image, "give me the cup")[1] == pytest.approx(a.stop(games[1].image, "give me the cup")[1],
+                                                                             rel=1e-5)
+    assert split == [(2, False), (1, True)]  # 2 rows: one on each device; 1 row: whole on both
+    with pytest.raises(ValueError, match="multiple of the 3 devices"):
+        Agent(config, init(0), tokenizer, devices=3, **OPTIONS)
+    with pytest.raises(ValueError, match="local devices"):
+        Agent(config, init(0), tokenizer, devices=len(jax.local_devices()) + 1, **OPTIONS)
 
 
 def test_games_from_records():

@@ -203,6 +203,7 @@ def run_selfplay(config, checkpoint: str, world: dict, out: str, k: int, hosts: 
     argv += ["--answers_fit"] if s.get("answers_fit") else []
     argv += ["--oracle_user"] if s.get("oracle_user") else []
     argv += ["--dialogue_needed"] if s.get("dialogue_needed") else []
+    argv += ["--devices", str(s.get("devices", "1"))]
     argv += ["--shard", str(hosts.index), "--num_shards", str(hosts.count)]
     selfplay.run(selfplay.build_parser().parse_args(argv))
     summary = _merged(out, hosts, lambda: selfplay.merge(out), selfplay.summarize_parts)
