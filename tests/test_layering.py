@@ -22,7 +22,7 @@ PACKAGES = ("sinvig_jax", "data_pipelines", "benchmarks", "analysis", "configs")
 # (layer, module patterns, layers it may import besides itself), bottom-up; see docs/DESIGN.md.
 LAYERS: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
     ("foundation", ("sinvig_jax", "sinvig_jax.constants", "sinvig_jax.tasks", "sinvig_jax.cli", "sinvig_jax.malloc",
-                    "sinvig_jax.config_lib", "data_pipelines", "data_pipelines.records",
+                    "sinvig_jax.xla_cpu", "sinvig_jax.config_lib", "data_pipelines", "data_pipelines.records",
                     "data_pipelines.dialogue_meta"), ()),
     ("host", ("sinvig_jax.boxes", "sinvig_jax.metrics", "sinvig_jax.images", "sinvig_jax.fingerprint",
               "sinvig_jax.compile_cache", "sinvig_jax.metric_writers", "sinvig_jax.chunked", "data_pipelines._common",
