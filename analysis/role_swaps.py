@@ -1,0 +1,118 @@
+"""Which role of a later round moves IVG: games of every role assignment in one `evaluate --crossval`
+run, side by side, each against a reference assignment over the same games.
+
+  python -m sinvig_jax.evaluate --checkpoint R2 --data data/tabletop --split test --evals ivg --seed 2 \\
+      --crossval "q=R0,g=R0,o=R0;q=R2,g=R0,o=R0;q=R0,g=R2,o=R0;q=R0,g=R0,o=R2;..." --out roles.json
+  python -m analysis.role_swaps roles.json --name R0=workdirs/tabletop_r0 --name R2=workdirs/evolve_x/r2/train
+
+Rows: the run's own assignment (`--checkpoint` in every role) and each `--crossval` entry, with the
+checkpoint of each role (Questioner, which also decides when to stop; Guesser; Oracle) by `--name`, the
+success rate, questions a game, and the paired difference against the `--base` row (default: the first
+crossval entry) with its standard error, over the games both played (matched by record).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import math
+import os
+import sys
+
+ROLES = ("questioner", "guesser", "oracle")
+
+
+def _games(path: str) -> dict[tuple[str, int], dict]:
+    rows: dict[tuple[str, int], dict] = {}
+    seen: collections.Counter = collections.Counter()
+    with open(path, encoding="utf-8") as f:
+        for line in f:
+            g = json.loads(line)
+            seen[g["record"]] += 1
+            rows[g["record"], seen[g["record"]]] = g
+    return rows
+
+
+def load(path: str) -> list[dict]:
+    """[{'roles': {role: checkpoint path}, 'games': {key: game}}], the run's own assignment first."""
+    with open(path, encoding="utf-8") as f:
+        result = json.load(f)
+    stem = os.path.splitext(path)[0]
+    out = []
+    if "ivg" in result.get("sections", {}):
+        out.append({"roles": {r: result["roles"][r]["path"] for r in ROLES},
+                    "games": _games(f"{stem}.ivg_games.jsonl")})
+    for i, e in enumerate(result.get("crossval", {}).get("entries", [])):
+        if e.get("ivg") is None:
+            raise ValueError(f"{path}: crossval entry {i} has no IVG result ({e.get('unavailable')})")
+        out.append({"roles": {r: e["roles"][r]["path"] for r in ROLES},
+                    "games": _games(f"{stem}.crossval{i}.ivg_games.jsonl")})
+    if not out:
+        raise ValueError(f"{path} holds no IVG games (run evaluate with --evals ivg and/or --crossval)")
+    return out
+
+
+def paired(a: dict, b: dict) -> tuple[float, float, int]:
+    """(mean success of b - a over the games both have, its standard error, games)."""
+    keys = sorted(set(a) & set(b))
+    if len(keys) < 2:
+        return float("nan"), float("nan"), len(keys)
+    d = [float(b[k]["success"]) - float(a[k]["success"]) for k in keys]
+    mean = sum(d) / len(d)
+    var = sum((x - mean) ** 2 for x in d) / (len(d) - 1)
+    return mean, math.sqrt(var / len(d)), len(d)
+
+
+def table(rows: list[dict], names: dict[str, str], base: int) -> str:
+    def short(path: str) -> str:
+        norm = os.path.normpath(path)
+        return next((n for n, p in names.items() if os.path.normpath(p) == norm), path)
+
+    ref = rows[base]["games"]
+    lines = ["| Questioner | Guesser | Oracle | IVG | questions a game | against the base row |",
+             "|---|---|---|---|---|---|"]
+    for i, r in enumerate(rows):
+        g = r["games"].values()
+        sr = 100 * sum(float(x["success"]) for x in g) / len(g)
+        turns = sum(int(x["num_turns"]) for x in g) / len(g)
+        if i == base:
+            diff = "(base)"
+        else:
+            m, se, n = paired(ref, r["games"])
+            diff = f"{100 * m:+.1f} +- {100 * se:.1f} ({n} games)"
+        lines.append(f"| {short(r['roles']['questioner'])} | {short(r['roles']['guesser'])} | "
+                     f"{short(r['roles']['oracle'])} | {sr:.1f} | {turns:.2f} | {diff} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("result", help="evaluate's --out JSON (its games files beside it)")
+    p.add_argument("--name", action="append", default=[], metavar="NAME=DIR", help="a checkpoint's short name")
+    p.add_argument("--base", type=int, default=None,
+                   help="the row the others are paired against (default: the first crossval entry)")
+    args = p.parse_args(argv)
+    names = {}
+    for item in args.name:
+        name, eq, path = item.partition("=")
+        if not eq or not name or not path:
+            p.error(f"--name {item!r}: want NAME=DIR")
+        names[name] = path
+    try:
+        rows = load(args.result)
+    except (OSError, ValueError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    with open(args.result, encoding="utf-8") as f:
+        own = "ivg" in json.load(f).get("sections", {})
+    base = args.base if args.base is not None else (1 if own and len(rows) > 1 else 0)
+    if not 0 <= base < len(rows):
+        print(f"error: --base {base}: the run has {len(rows)} rows", file=sys.stderr)
+        return 2
+    print(table(rows, names, base))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
