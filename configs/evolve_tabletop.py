@@ -37,6 +37,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # False: a control arm, each round trains the same way on the other sources only (no self-play, no
     # polishing): what a round's steps alone are worth
     c.round.generated = True
+    # tasks the self-play data does not train, e.g. ("oracle_answer", "oracle_request"): the Oracle then
+    # learns only from the human-style data, not from its own answers in the kept games
+    c.round.generated_skip_tasks = ()
     # overrides of `train` for R1.. (R(k) starts from R(k-1)'s weights with a fresh schedule)
     c.round.overrides = ("optim.lr=5e-4", "optim.muon_lr=0.005", "optim.warmup_frac=0.1", "train.eval_every=0",
                          "train.ckpt_every=100")

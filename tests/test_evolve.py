@@ -83,6 +83,16 @@ def test_mix_round_links_the_world_and_takes_the_polished_games_first(tmp_path):
     t = loop.round_train_config(c, w, mix2, "R1DIR")
     assert t.train.init_from == "R1DIR" and t.train.total_steps == mix2["steps"] and t.optim.lr == 5e-4
     assert t.data.tasks.detection == 0.0 and "refer" not in t.data.source_tasks and t.data.dir == mix2["dir"]
+    # the Oracle's tasks kept off the self-play data: each gen_rK source trains the other tasks only
+    c.round.generated_skip_tasks = ("oracle_answer", "oracle_request")
+    t = loop.round_train_config(c, w, mix2, "R1DIR")
+    for name in ("gen_r1", "gen_r2"):
+        assert set(t.data.source_tasks[name]) == set(dict(t.data.tasks)) - {"oracle_answer", "oracle_request"}
+    assert "train" not in t.data.source_tasks  # the world's dialogues still train the Oracle
+    c.round.generated_skip_tasks = ("oracle",)
+    with pytest.raises(loop.EvolveError, match="generated_skip_tasks"):
+        loop.round_train_config(c, w, mix2, "R1DIR")
+    c.round.generated_skip_tasks = ()
     # the steps-only control: no generated data at all, the other sources at their rate, min_steps
     c.data_mode, c.round.min_steps = "HE", 7
     ctl = loop.mix_round(c, w, str(tmp_path / "ctl"), 2, None, None)

@@ -310,6 +310,15 @@ def round_train_config(config, world: dict, mix: dict, init_from: str) -> ml_col
     c.data.dir = mix["dir"]
     c.data.mixture = dict(mix["mixture"])
     c.train.total_steps, c.train.time_budget_s, c.train.init_from = int(mix["steps"]), 0.0, init_from
+    skip = tuple(config.round.get("generated_skip_tasks", ()) or ())
+    if skip:  # the self-play data trains every task but these (e.g. the Oracle's, on its own answers)
+        unknown = sorted(set(skip) - set(dict(c.data.tasks)))
+        if unknown:
+            raise EvolveError(f"config.round.generated_skip_tasks: {unknown} are not tasks of config.train.data.tasks "
+                              f"({sorted(dict(c.data.tasks))})")
+        kept = {t: float(w) for t, w in dict(c.data.tasks).items() if t not in skip}
+        c.data.source_tasks = {**dict(c.data.source_tasks),
+                               **{name: dict(kept) for name in mix["mixture"] if name.startswith("gen_r")}}
     for item in config.round.overrides:
         key, eq, text = str(item).partition("=")
         if not eq:

@@ -158,6 +158,9 @@ def write(workdir: str, config) -> dict[str, Any]:
                "each round trains on the other sources alone)")
             + ("; in self-play the world's truthful scripted user states the requests and answers (an upper "
                "bound, `selfplay.oracle_user`)" if config.selfplay.get("oracle_user", False) else "")
+            + (f"; the self-play data does not train {', '.join(f'`{t}`' for t in skip)} "
+               "(`round.generated_skip_tasks`)" if (skip := tuple(config.round.get("generated_skip_tasks", ()) or ()))
+               else "")
             + (f"; the rounds train with {', '.join(rates)}" if (rates := [
                 f"`{o}`" for o in config.round.overrides if str(o).startswith("optim.")]) else "")
             + ". Success rates in %.")
