@@ -24,6 +24,22 @@ HEADLINE = (("val_mt_vg", "val MT-VG"), ("test_mt_vg", "test MT-VG"), ("ivg", "I
 GAMES = (("ivg", "test.ivg_games.jsonl"), ("ivg_user", "test.ivg_user_games.jsonl"))
 
 
+def read_games(path: str) -> dict[tuple[str, int], dict]:
+    """An evaluate games log (JSONL) as {(record, its n-th game): game}: the key pairs games across runs."""
+    rows: dict[tuple[str, int], dict] = {}
+    seen: collections.Counter = collections.Counter()
+    with open(path, encoding="utf-8") as f:
+        for line in f:
+            g = json.loads(line)
+            seen[g["record"]] += 1
+            rows[g["record"], seen[g["record"]]] = g
+    return rows
+
+
+def successes(games: dict[tuple[str, int], dict]) -> dict[tuple[str, int], float]:
+    return {k: float(g["success"]) for k, g in games.items()}
+
+
 def load_run(workdir: str) -> dict:
     with open(os.path.join(workdir, "report.json"), encoding="utf-8") as f:
         report = json.load(f)
@@ -32,14 +48,7 @@ def load_run(workdir: str) -> dict:
         for key, name in GAMES:
             path = os.path.join(workdir, f"r{r['round']}", "eval", name)
             if os.path.exists(path):
-                with open(path, encoding="utf-8") as f:
-                    seen = collections.Counter()
-                    rows = {}
-                    for line in f:
-                        g = json.loads(line)
-                        seen[g["record"]] += 1
-                        rows[g["record"], seen[g["record"]]] = float(g["success"])
-                games[r["round"], key] = rows
+                games[r["round"], key] = successes(read_games(path))
     return {"rounds": {r["round"]: r for r in report["rounds"]}, "games": games, "workdir": workdir}
 
 

@@ -14,54 +14,34 @@ crossval entry) with its standard error, over the games both played (matched by 
 from __future__ import annotations
 
 import argparse
-import collections
 import json
-import math
 import os
 import sys
+
+from analysis.evolve_arms import paired, read_games, successes
 
 ROLES = ("questioner", "guesser", "oracle")
 
 
-def _games(path: str) -> dict[tuple[str, int], dict]:
-    rows: dict[tuple[str, int], dict] = {}
-    seen: collections.Counter = collections.Counter()
-    with open(path, encoding="utf-8") as f:
-        for line in f:
-            g = json.loads(line)
-            seen[g["record"]] += 1
-            rows[g["record"], seen[g["record"]]] = g
-    return rows
-
-
-def load(path: str) -> list[dict]:
-    """[{'roles': {role: checkpoint path}, 'games': {key: game}}], the run's own assignment first."""
+def load(path: str) -> tuple[list[dict], bool]:
+    """([{'roles': {role: checkpoint path}, 'games': {key: game}}], whether the first row is the run's own
+    assignment, not a crossval entry)."""
     with open(path, encoding="utf-8") as f:
         result = json.load(f)
     stem = os.path.splitext(path)[0]
     out = []
-    if "ivg" in result.get("sections", {}):
+    own = "ivg" in result.get("sections", {})
+    if own:
         out.append({"roles": {r: result["roles"][r]["path"] for r in ROLES},
-                    "games": _games(f"{stem}.ivg_games.jsonl")})
+                    "games": read_games(f"{stem}.ivg_games.jsonl")})
     for i, e in enumerate(result.get("crossval", {}).get("entries", [])):
         if e.get("ivg") is None:
             raise ValueError(f"{path}: crossval entry {i} has no IVG result ({e.get('unavailable')})")
         out.append({"roles": {r: e["roles"][r]["path"] for r in ROLES},
-                    "games": _games(f"{stem}.crossval{i}.ivg_games.jsonl")})
+                    "games": read_games(f"{stem}.crossval{i}.ivg_games.jsonl")})
     if not out:
         raise ValueError(f"{path} holds no IVG games (run evaluate with --evals ivg and/or --crossval)")
-    return out
-
-
-def paired(a: dict, b: dict) -> tuple[float, float, int]:
-    """(mean success of b - a over the games both have, its standard error, games)."""
-    keys = sorted(set(a) & set(b))
-    if len(keys) < 2:
-        return float("nan"), float("nan"), len(keys)
-    d = [float(b[k]["success"]) - float(a[k]["success"]) for k in keys]
-    mean = sum(d) / len(d)
-    var = sum((x - mean) ** 2 for x in d) / (len(d) - 1)
-    return mean, math.sqrt(var / len(d)), len(d)
+    return out, own
 
 
 def table(rows: list[dict], names: dict[str, str], base: int) -> str:
@@ -79,7 +59,7 @@ def table(rows: list[dict], names: dict[str, str], base: int) -> str:
         if i == base:
             diff = "(base)"
         else:
-            m, se, n = paired(ref, r["games"])
+            m, se, n = paired(successes(ref), successes(r["games"]))
             diff = f"{100 * m:+.1f} +- {100 * se:.1f} ({n} games)"
         lines.append(f"| {short(r['roles']['questioner'])} | {short(r['roles']['guesser'])} | "
                      f"{short(r['roles']['oracle'])} | {sr:.1f} | {turns:.2f} | {diff} |")
@@ -100,12 +80,10 @@ def main(argv=None) -> int:
             p.error(f"--name {item!r}: want NAME=DIR")
         names[name] = path
     try:
-        rows = load(args.result)
+        rows, own = load(args.result)
     except (OSError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    with open(args.result, encoding="utf-8") as f:
-        own = "ivg" in json.load(f).get("sections", {})
     base = args.base if args.base is not None else (1 if own and len(rows) > 1 else 0)
     if not 0 <= base < len(rows):
         print(f"error: --base {base}: the run has {len(rows)} rows", file=sys.stderr)
