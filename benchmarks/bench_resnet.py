@@ -137,9 +137,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from sinvig_jax import xla_cpu
     from sinvig_jax.malloc import reexec_with_tunables
 
-    xla_cpu.apply_defaults()  # AVX2-wide vector code on x86-64 (xla_cpu.py)
     reexec_with_tunables()  # as the trainer does; SINVIG_SYSTEM_MALLOC=1 measures without (malloc.py)
     raise SystemExit(main())

@@ -108,8 +108,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from sinvig_jax import xla_cpu
-
-    xla_cpu.apply_defaults()  # AVX2-wide vector code on x86-64 (xla_cpu.py)
     malloc.reexec_with_tunables()
     raise SystemExit(main())

@@ -443,9 +443,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from sinvig_jax import xla_cpu
     from sinvig_jax.malloc import reexec_with_tunables
 
-    xla_cpu.apply_defaults()  # AVX2-wide vector code on x86-64 (xla_cpu.py)
     reexec_with_tunables()  # once, with glibc settings that keep XLA's freed buffers (malloc.py)
     raise SystemExit(main())

@@ -50,8 +50,12 @@ def reexec_with_tunables() -> None:
     Call it first thing in a command line entry point's `if __name__ == "__main__":`, never from
     library code: the process is replaced (same interpreter, same arguments), so nothing done before
     the call survives. Does nothing if there is nothing to add, or where the original command line is
-    unknown (`sys.orig_argv`, Python >= 3.10).
+    unknown (`sys.orig_argv`, Python >= 3.10). First it sets the process's XLA:CPU defaults
+    (`xla_cpu.apply_defaults`: AVX2-wide vector code on x86-64), which the re-executed process inherits.
     """
+    from sinvig_jax import xla_cpu
+
+    xla_cpu.apply_defaults()
     if sys.platform != "linux" or platform.libc_ver()[0] != "glibc" or not getattr(sys, "orig_argv", None):
         return
     env = tunables_env(dict(os.environ))

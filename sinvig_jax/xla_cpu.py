@@ -7,8 +7,8 @@ over 200 steps (three A/Bs in one process, BENCHMARKS.md, "Train step"); OFA-tin
 is in the matrix products XLA hands to its own kernels, was unchanged. A machine without AVX-512 gets
 the same code either way.
 
-`apply_defaults()` adds `--xla_cpu_max_isa=AVX2` to XLA_FLAGS for the process and its children: call it
-in a command line entry point before JAX starts its backend (it reads XLA_FLAGS once). It changes
+`apply_defaults()` adds `--xla_cpu_max_isa=AVX2` to XLA_FLAGS for the process and its children before
+JAX starts its backend (it reads XLA_FLAGS once): the entry points' `malloc.reexec_with_tunables()` calls it. It changes
 nothing off x86-64, where XLA_FLAGS already names `xla_cpu_max_isa`, or with `SINVIG_XLA_ISA=native`
 (XLA's own choice). `SINVIG_XLA_ISA=AVX512` (any XLA ISA name) sets another cap.
 """
