@@ -124,8 +124,14 @@ class RoleModel:
         return self.model.apply(variables, dec_inputs, enc_out, enc_mask, train=False, method=self.model.decode)
 
     def stop_prob(self, variables, images: Images, enc_tokens) -> jax.Array:
+        """p("yes, it is clear") per row: float32 [B], one jitted call (the {yes, no} softmax inside it:
+        run eagerly, its slices and sigmoid were five dispatches of a few rows each)."""
         if self.yes_id is None:
             raise ValueError("RoleModel needs yes_id/no_id for the stop predictor")
+        return self._stop_prob(variables, images, enc_tokens)
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def _stop_prob(self, variables, images: Images, enc_tokens) -> jax.Array:
         logits = self.first_logits(variables, images, enc_tokens)
         return decoding.yes_no_decision(logits, self.yes_id, self.no_id)[1]
 
