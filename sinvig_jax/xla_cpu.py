@@ -3,7 +3,10 @@
 XLA's CPU backend compiles each fusion (elementwise work, reductions, normalisation, the optimizer's
 updates) for the host's widest vector instructions. On an AVX-512 machine (AMD EPYC, 2 cores) the
 tabletop train step ran 9-11% faster with that code capped at AVX2, with the same losses bit for bit
-over 200 steps (three A/Bs in one process, BENCHMARKS.md, "Train step"); OFA-tiny's step, whose time
+over 200 steps at one batch shape (three A/Bs in one process, BENCHMARKS.md, "Train step"), but a whole
+R0 run's losses part from step 50 (the rounding of other shapes' fusions differs; "The main job"
+there), so on such a machine the cap's runs and XLA's own choice's differ within a seed's spread.
+OFA-tiny's step, whose time
 is in the matrix products XLA hands to its own kernels, was unchanged. A machine without AVX-512 gets
 the same code either way.
 
