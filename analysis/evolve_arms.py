@@ -6,8 +6,9 @@
 Each NAME=WORKDIR is one `python -m sinvig_jax.evolve` run (its report.json and rounds' eval files); a name
 given several times is one arm over several seeds (means, and the seeds' range). Paired differences are
 over the same games (test split, matched by record): IVG with the model Oracle and with the scripted user,
-each round against the arm's R0 and each arm's last round against the first arm's; the standard error is
-that of the mean per-game difference.
+each round against the arm's R0 and each run's last round against the first arm's run of the same seed
+(`seed` of its evolve_config.json: the arms of one seed share their R0; the first arm's first run where
+no seed matches); the standard error is that of the mean per-game difference.
 """
 
 from __future__ import annotations
@@ -49,7 +50,18 @@ def load_run(workdir: str) -> dict:
             path = os.path.join(workdir, f"r{r['round']}", "eval", name)
             if os.path.exists(path):
                 games[r["round"], key] = successes(read_games(path))
-    return {"rounds": {r["round"]: r for r in report["rounds"]}, "games": games, "workdir": workdir}
+    seed = None
+    config = os.path.join(workdir, "evolve_config.json")
+    if os.path.exists(config):
+        with open(config, encoding="utf-8") as f:
+            seed = json.load(f).get("seed")
+    return {"rounds": {r["round"]: r for r in report["rounds"]}, "games": games, "workdir": workdir, "seed": seed}
+
+
+def base_run(first_arm: list[dict], run: dict) -> dict:
+    """The first arm's run to pair `run` with: the one of the same seed, else its first."""
+    same = [r for r in first_arm if r["seed"] is not None and r["seed"] == run["seed"]]
+    return same[0] if same else first_arm[0]
 
 
 def paired(a: dict, b: dict) -> tuple[float, float, int]:
@@ -83,11 +95,12 @@ def table(arms: dict[str, list[dict]]) -> str:
             lines.append(f"| {name} | {len(runs)} | R{k} | " + " | ".join(cells) + " |")
     lines += ["", "Paired over the same test games (points, mean difference +- its standard error; games):", "",
               "| arm | seed workdir | difference | IVG (model Oracle) | IVG (scripted user) |", "|---|---|---|---|---|"]
-    first = next(iter(arms.values()))[0]
+    first_arm = next(iter(arms.values()))
     for name, runs in arms.items():
         for run in runs:
             last = max(run["rounds"])
             rows = [(f"R{k} - R0", 0, run, k) for k in sorted(run["rounds"]) if k > 0]
+            first = base_run(first_arm, run)
             if run is not first and last in first["rounds"]:
                 rows.append((f"R{last} - {os.path.basename(first['workdir'])} R{last}", last, first, last))
             for label, k0, base, k in rows:

@@ -8,7 +8,7 @@ import pytest
 from analysis import evolve_arms
 
 
-def _run(d, successes):  # successes[k] = per-game success of round k's test IVG games
+def _run(d, successes, seed=None):  # successes[k] = per-game success of round k's test IVG games
     rounds = []
     for k, s in enumerate(successes):
         os.makedirs(d / f"r{k}" / "eval")
@@ -17,6 +17,8 @@ def _run(d, successes):  # successes[k] = per-game success of round k's test IVG
                 f.write(json.dumps({"record": f"r{i // 2}", "success": ok}) + "\n")  # two games a record
         rounds.append({"round": k, "ivg": sum(s) / len(s), "val_mt_vg": 0.5})
     (d / "report.json").write_text(json.dumps({"rounds": rounds}))
+    if seed is not None:
+        (d / "evolve_config.json").write_text(json.dumps({"seed": seed}))
     return str(d)
 
 
@@ -34,3 +36,16 @@ def test_paired_differences_and_seeds(tmp_path, capsys):
     with pytest.raises(SystemExit):
         evolve_arms.main([f"z={tmp_path}"])  # no report.json
     assert "no report.json" in capsys.readouterr().err
+
+
+def test_arms_pair_with_the_first_arms_run_of_the_same_seed(tmp_path):
+    x0 = _run(tmp_path / "x0", [[1, 0, 0, 1], [1, 0, 0, 1]], seed=0)
+    x1 = _run(tmp_path / "x1", [[0, 0, 0, 0], [0, 0, 0, 0]], seed=1)
+    y1 = _run(tmp_path / "y1", [[0, 0, 0, 0], [1, 1, 0, 0]], seed=1)
+    y2 = _run(tmp_path / "y2", [[1, 1, 1, 1], [1, 1, 1, 1]], seed=2)
+    out = tmp_path / "arms.md"
+    assert evolve_arms.main([f"x={x0}", f"x={x1}", f"y={y1}", f"y={y2}", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "| y | y1 | R1 - x1 R1 | +50.0 +- 28.9 (4) |" in text  # seed 1 against seed 1, not x0
+    assert "| y | y2 | R1 - x0 R1 | +50.0 +- 28.9 (4) |" in text  # no seed 2 in x: its first run
+    assert "| x | x1 | R1 - x" not in text  # the first arm's own seed-1 run is its own base: no row
