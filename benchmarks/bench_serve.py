@@ -15,7 +15,8 @@ lock) or in one spawned process beside it (process: as a robot's client would be
 Per arm (batching on: --max_batch, --max_wait_ms, each role call split into the bucketed calls the
 warm-up's timings make cheapest; pad: the same, each role call padded to one bucket; off: max_batch
 1, no wait), --workers model threads and client count, the clients share --actions actions (bounded
-by --max_seconds too): actions/s, latency p50 / p99 and the mean batch size the server saw; errors
+by --max_seconds too): actions/s, latency p50 / p99 and the mean batch size the server saw (with
+--repeats, each ratio pools the repeats and gives the range of the repeats' own ratios); errors
 are counted, and any error fails the run (exit 1). Before that it measures the first action of a
 service without warm-up (it compiles its shapes) against one after `Agent.warm_up` (JAX's persistent
 compilation cache in --compile_cache makes a rerun's warm-up a read).
@@ -317,7 +318,13 @@ def main(argv=None) -> int:
                       if r else ["-"] * 3)
         for k, o in ratios:
             r, off = rows.get((*k, n)), rows.get((*o, n))
-            cells.append(f"{r['actions_per_s'] / off['actions_per_s']:.2f}x" if r and off else "-")
+            cell = f"{r['actions_per_s'] / off['actions_per_s']:.2f}x" if r and off else "-"
+            each = [x["actions_per_s"] / y["actions_per_s"] for x, y in zip(repeats.get((*k, n), []),
+                                                                             repeats.get((*o, n), []), strict=False)]
+            if r and off and len(each) > 1:  # the repeats ran interleaved: each one's ratio shows the drift
+                cell += f" ({min(each):.2f}-{max(each):.2f})"
+                result.setdefault("repeat_ratios", {})[f"{name[k]} / {name[o]} @ {n}"] = [round(x, 3) for x in each]
+            cells.append(cell)
         print("| " + " | ".join(cells) + " |")
     total = sum(r["actions"] for r in result["runs"])
     errors = sum(r["errors"] for r in result["runs"])
