@@ -6,9 +6,8 @@ tabletop train step ran 9-11% faster with that code capped at AVX2, with the sam
 over 200 steps at one batch shape (three A/Bs in one process, BENCHMARKS.md, "Train step"), but a whole
 R0 run's losses part from step 50 (the rounding of other shapes' fusions differs; "The main job"
 there), so on such a machine the cap's runs and XLA's own choice's differ within a seed's spread.
-OFA-tiny's step, whose time
-is in the matrix products XLA hands to its own kernels, was unchanged. A machine without AVX-512 gets
-the same code either way.
+OFA-tiny's step, whose time is in the matrix products XLA hands to its own kernels, was unchanged. A
+machine without AVX-512 gets the same code either way.
 
 `apply_defaults()` adds `--xla_cpu_max_isa=AVX2` to XLA_FLAGS for the process and its children before
 JAX starts its backend (it reads XLA_FLAGS once): the entry points' `malloc.reexec_with_tunables()` calls it. It changes
