@@ -49,17 +49,16 @@ def table(rows: list[dict], names: dict[str, str], base: int) -> str:
         norm = os.path.normpath(path)
         return next((n for n, p in names.items() if os.path.normpath(p) == norm), path)
 
-    ref = rows[base]["games"]
+    wins = [successes(r["games"]) for r in rows]
     lines = ["| Questioner | Guesser | Oracle | IVG | questions a game | against the base row |",
              "|---|---|---|---|---|---|"]
     for i, r in enumerate(rows):
-        g = r["games"].values()
-        sr = 100 * sum(float(x["success"]) for x in g) / len(g)
-        turns = sum(int(x["num_turns"]) for x in g) / len(g)
+        sr = 100 * sum(wins[i].values()) / len(wins[i])
+        turns = sum(int(x["num_turns"]) for x in r["games"].values()) / len(r["games"])
         if i == base:
             diff = "(base)"
         else:
-            m, se, n = paired(successes(ref), successes(r["games"]))
+            m, se, n = paired(wins[base], wins[i])
             diff = f"{100 * m:+.1f} +- {100 * se:.1f} ({n} games)"
         lines.append(f"| {short(r['roles']['questioner'])} | {short(r['roles']['guesser'])} | "
                      f"{short(r['roles']['oracle'])} | {sr:.1f} | {turns:.2f} | {diff} |")

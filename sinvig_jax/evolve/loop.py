@@ -310,7 +310,9 @@ def round_train_config(config, world: dict, mix: dict, init_from: str) -> ml_col
     c.data.dir = mix["dir"]
     c.data.mixture = dict(mix["mixture"])
     c.train.total_steps, c.train.time_budget_s, c.train.init_from = int(mix["steps"]), 0.0, init_from
-    skip = tuple(config.round.get("generated_skip_tasks", ()) or ())
+    from sinvig_jax.evolve.report import generated_skip_tasks
+
+    skip = generated_skip_tasks(config)
     if skip:  # the self-play data trains every task but these (e.g. the Oracle's, on its own answers)
         unknown = sorted(set(skip) - set(dict(c.data.tasks)))
         if unknown:

@@ -149,6 +149,11 @@ def plot(rows: list[dict[str, Any]], path: str) -> None:
     os.replace(tmp, path)
 
 
+def generated_skip_tasks(config) -> tuple[str, ...]:
+    """`config.round.generated_skip_tasks`: the tasks the rounds' self-play data does not train."""
+    return tuple(config.round.get("generated_skip_tasks", ()) or ())
+
+
 def write(workdir: str, config) -> dict[str, Any]:
     rows = collect(workdir, int(config.rounds))
     note = (f"Workdir `{workdir}`; rounds {config.rounds}, data mode {config.data_mode}, polishing "
@@ -159,7 +164,7 @@ def write(workdir: str, config) -> dict[str, Any]:
             + ("; in self-play the world's truthful scripted user states the requests and answers (an upper "
                "bound, `selfplay.oracle_user`)" if config.selfplay.get("oracle_user", False) else "")
             + (f"; the self-play data does not train {', '.join(f'`{t}`' for t in skip)} "
-               "(`round.generated_skip_tasks`)" if (skip := tuple(config.round.get("generated_skip_tasks", ()) or ()))
+               "(`round.generated_skip_tasks`)" if (skip := generated_skip_tasks(config))
                else "")
             + (f"; the rounds train with {', '.join(rates)}" if (rates := [
                 f"`{o}`" for o in config.round.overrides if str(o).startswith("optim.")]) else "")
