@@ -20,6 +20,13 @@ by --max_seconds too): actions/s, latency p50 / p99 and the mean batch size the 
 are counted, and any error fails the run (exit 1). Before that it measures the first action of a
 service without warm-up (it compiles its shapes) against one after `Agent.warm_up` (JAX's persistent
 compilation cache in --compile_cache makes a rerun's warm-up a read).
+
+Each run also reports where the CPU time goes, in ms an action (Linux `/proc/self/task`): this
+process's threads by role (`THREAD_ROLES`: the model workers, XLA's intra-op pool, XLA's other
+native threads, the HTTP event loop, the request threads that decode images, the rest) and the
+client threads' own (`time.thread_time`, summed over them), and the cores all of it kept busy. On a
+CPU the ratio of two arms' CPU time an action bounds the ratio of their throughputs once the cores
+are full.
 Loopback only; bounded in actions and time. Prints a markdown table; --out writes JSON.
 """
 
@@ -27,16 +34,24 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import functools
 import json
 import os
 import platform
 import sys
 import threading
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
 ARMS = ("on", "pad", "off")
+# this process's threads by role, first match wins: (role, the Python thread name's or the OS thread
+# name's prefix); Python threads are named by threading, XLA's by the OS ('tf_XLAEigen' is its
+# intra-op pool, unnamed native threads keep the process's name)
+THREAD_ROLES = (("model workers", "sinvig-model-worker"), ("XLA intra-op pool", "tf_XLAEigen"),
+                ("HTTP event loop", "sinvig-http"), ("request threads", "AnyIO worker thread"),
+                ("client threads", "client_"))
 MODES = ("thread", "process")
 
 
@@ -54,7 +69,8 @@ def parse_args(argv=None):
                    "timings; pad: batching, each role call padded to one bucket; off: one query at a time")
     p.add_argument("--actions", type=int, default=300, help="actions per (arm, clients) run")
     p.add_argument("--max_seconds", type=float, default=240.0, help="time bound per run")
-    p.add_argument("--workers", default="2", help="model-worker threads per service, a list runs each arm at each")
+    p.add_argument("--workers", default="2", help="model workers per service: N threads, or pN worker processes "
+                   "(`serve --worker_processes`, each pinned to a core); a list runs each arm at each")
     p.add_argument("--client_modes", default="thread", help="where the client threads run: thread (in the "
                    "server's process) or process (one spawned process); a list runs each arm in each")
     p.add_argument("--repeats", type=int, default=1, help="run the arms this many times, interleaved (A/B against "
@@ -101,6 +117,53 @@ def load_dialogues(a) -> list[tuple[bytes, str, object]]:
     return recs
 
 
+def thread_cpu(worker_pids: Sequence[int] = ()) -> dict[int, tuple[str, float]]:
+    """{thread id: (role, CPU seconds so far)} of this process's threads, and of each worker process
+    (all its threads) in `worker_pids` (empty off Linux)."""
+    python_names = {t.native_id: t.name for t in threading.enumerate()}
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    out = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                stat = f.read()
+        except OSError:  # the thread ended
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        name = python_names.get(int(tid)) or stat[stat.index("(") + 1:stat.rindex(")")]
+        role = next((r for r, prefix in THREAD_ROLES if name.startswith(prefix)), None)
+        if role is None:
+            role = "other Python threads" if int(tid) in python_names else "XLA's other native threads"
+        out[int(tid)] = (role, (int(fields[11]) + int(fields[12])) / tick)
+    for pid in worker_pids:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                stat = f.read()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        out[-pid] = ("worker processes", (int(fields[11]) + int(fields[12])) / tick)
+    return out
+
+
+def cpu_split(before: dict, after: dict, actions: int, seconds: float, client_s: float) -> dict:
+    """CPU ms an action by thread role between two `thread_cpu` snapshots; the clients' own CPU time
+    (client_s) replaces their threads' share of this process (in process mode they have none here)."""
+    roles: dict[str, float] = {}
+    for tid, (role, s) in after.items():
+        roles[role] = roles.get(role, 0.0) + s - before.get(tid, (role, 0.0))[1]
+    roles.pop("client threads", None)
+    server = sum(roles.values())
+    per = {r: round(1000 * v / max(actions, 1), 3) for r, v in sorted(roles.items(), key=lambda x: -x[1])}
+    return {"server_ms": round(1000 * server / max(actions, 1), 3), "server_ms_by_role": per,
+            "client_ms": round(1000 * client_s / max(actions, 1), 3),
+            "cores_busy": round((server + client_s) / seconds, 3) if seconds else 0.0}
+
+
 def percentile(xs, q):
     return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
 
@@ -114,6 +177,8 @@ def run_load(url: str, dialogues, clients: int, actions: int, max_seconds: float
     state = {"actions": 0, "errors": 0, "error_kinds": {}, "dialogues": 0}
     latencies: list[float] = []
     batch_sizes: list[int] = []
+    client_cpu: list[float] = []  # each client thread's CPU seconds
+    server_ms: dict[str, list[float]] = {"total": [], "queue": [], "model": []}  # the replies' own latencies
     deadline = time.perf_counter() + max_seconds
 
     def take() -> bool:
@@ -127,6 +192,8 @@ def run_load(url: str, dialogues, clients: int, actions: int, max_seconds: float
         with lock:
             latencies.append(time.perf_counter() - t0)
             batch_sizes.append(reply.batch_size)
+            for k in server_ms:
+                server_ms[k].append(float(reply.latency_ms.get(k, float("nan"))))
 
     def fail(e: Exception) -> None:
         with lock:
@@ -135,6 +202,7 @@ def run_load(url: str, dialogues, clients: int, actions: int, max_seconds: float
             state["error_kinds"][key] = state["error_kinds"].get(key, 0) + 1
 
     def worker(k: int) -> None:
+        cpu0 = time.thread_time()
         client = Client(url, timeout=120)
         rng = np.random.default_rng(seed * 1000 + k)
         n = 0
@@ -157,16 +225,19 @@ def run_load(url: str, dialogues, clients: int, actions: int, max_seconds: float
             except (ServiceError, OSError) as e:
                 fail(e)
         client.close()
+        with lock:
+            client_cpu.append(time.thread_time() - cpu0)
 
     t0 = time.perf_counter()
-    with concurrent.futures.ThreadPoolExecutor(clients) as pool:
+    with concurrent.futures.ThreadPoolExecutor(clients, thread_name_prefix="client") as pool:
         list(pool.map(worker, range(clients)))
     wall = time.perf_counter() - t0
     done = len(latencies)
     return {"clients": clients, "actions": done, "errors": state["errors"], "error_kinds": state["error_kinds"],
             "dialogues": state["dialogues"], "seconds": wall, "actions_per_s": done / wall if wall else 0.0,
             "p50_ms": percentile(latencies, 50) * 1000, "p99_ms": percentile(latencies, 99) * 1000,
-            "mean_batch": float(np.mean(batch_sizes)) if batch_sizes else 0.0,
+            "mean_batch": float(np.mean(batch_sizes)) if batch_sizes else 0.0, "client_cpu_s": sum(client_cpu),
+            "server_mean_ms": {k: float(np.nanmean(v)) if v else float("nan") for k, v in server_ms.items()},
             "latencies_ms": [round(x * 1000, 3) for x in latencies], "batch_sizes": batch_sizes}
 
 
@@ -204,9 +275,17 @@ def pooled(runs: list[dict]) -> dict:
     lat = [x for r in runs for x in r["latencies_ms"]]
     sizes = [x for r in runs for x in r["batch_sizes"]]
     seconds = sum(r["seconds"] for r in runs)
-    return {"actions": sum(r["actions"] for r in runs), "actions_per_s": sum(r["actions"] for r in runs) / seconds,
+    actions = sum(r["actions"] for r in runs)
+    roles: dict[str, float] = {}
+    for r in runs:
+        for k, v in r["cpu"]["server_ms_by_role"].items():
+            roles[k] = roles.get(k, 0.0) + v * r["actions"] / max(actions, 1)
+    cpu = {"server_ms": sum(r["cpu"]["server_ms"] * r["actions"] for r in runs) / max(actions, 1),
+           "client_ms": sum(r["cpu"]["client_ms"] * r["actions"] for r in runs) / max(actions, 1),
+           "server_ms_by_role": {k: round(v, 3) for k, v in sorted(roles.items(), key=lambda x: -x[1])}}
+    return {"actions": actions, "actions_per_s": actions / seconds,
             "p50_ms": percentile(lat, 50), "p99_ms": percentile(lat, 99),
-            "mean_batch": float(np.mean(sizes)) if sizes else 0.0}
+            "mean_batch": float(np.mean(sizes)) if sizes else 0.0, "cpu": cpu}
 
 
 def first_actions(batcher_kw, agent, dialogues, n: int = 3) -> list[float]:
@@ -267,7 +346,10 @@ def main(argv=None) -> int:
     print(f"after warm-up: first actions {', '.join(f'{x * 1000:.0f}' for x in after)} ms", flush=True)
 
     clients = [int(c) for c in a.clients.split(",")]
-    workers = [int(w) for w in a.workers.split(",")]
+    workers = [w.strip() for w in a.workers.split(",")]
+    bad = [w for w in workers if not (w.removeprefix("p").isdigit() and int(w.removeprefix("p")) >= 1)]
+    if bad:
+        sys.exit(f"error: --workers {bad}: give N (threads) or pN (processes), N >= 1")
     modes = a.client_modes.split(",")
     unknown = [arm for arm in a.arms.split(",") if arm not in ARMS] + [m for m in modes if m not in MODES]
     if unknown:
@@ -278,18 +360,38 @@ def main(argv=None) -> int:
         kw = ({"max_batch": a.max_batch, "max_wait_ms": a.max_wait_ms, "split": arm == "on"} if arm != "off"
               else {"max_batch": 1, "max_wait_ms": 0.0})
         load_fn = child.run if mode == "process" else (lambda url, *args, **kw: run_load(url, dialogues, *args, **kw))
-        batcher = Batcher(agent, warmup="none", max_queue=4096, timings=timings, workers=w, **kw).start()
+        if w.startswith("p"):  # worker processes warm up on their own (from the compilation cache)
+            kw.update(processes=int(w[1:]), agent_factory=functools.partial(load_agent, a), compile_cache=cache)
+        else:
+            kw.update(warmup="none", timings=timings, workers=int(w))
+        t_ready = time.perf_counter()
+        batcher = Batcher(agent, max_queue=4096, **kw).start()
         batcher.ready.wait()
+        if batcher.error is not None:
+            sys.exit(f"error: the model workers did not start: {batcher.error}")
+        if batcher.processes:
+            print(f"{w}: {batcher.processes} worker processes ready in {time.perf_counter() - t_ready:.1f} s",
+                  flush=True)
         with ServerThread(create_app(batcher, Limits(request_timeout_s=300.0))) as srv:
             load_fn(srv.url, 2, 8, 60.0, seed=99)  # untimed: connections, threads, first batches
             for n in clients:
+                pids = [p.process.pid for p in batcher._procs]
+                before = thread_cpu(pids)
                 r = load_fn(srv.url, n, a.actions, a.max_seconds)
-                r.update(batching=arm, workers=w, clients_in=mode)
+                r.update(batching=arm, workers=w, clients_in=mode,
+                         cpu=cpu_split(before, thread_cpu(pids), r["actions"], r["seconds"], r["client_cpu_s"]))
                 result["runs"].append(r)
                 print(f"workers {w} batching {arm:3s} clients {n:3d} ({mode}): {r['actions']} actions in "
                       f"{r['seconds']:.1f} s = {r['actions_per_s']:.1f}/s, p50 {r['p50_ms']:.0f} ms, p99 "
                       f"{r['p99_ms']:.0f} ms, mean batch {r['mean_batch']:.1f}, errors {r['errors']} "
                       f"{r['error_kinds'] or ''}", flush=True)
+                c, m = r["cpu"], r["server_mean_ms"]
+                print(f"  mean ms an action: at the client {np.mean(r['latencies_ms']):.1f}, in the server "
+                      f"{m['total']:.1f} (queued {m['queue']:.1f}, its batch's model time {m['model']:.1f})",
+                      flush=True)
+                print(f"  CPU ms an action: server {c['server_ms']:.2f} ("
+                      + ", ".join(f"{k} {v:.2f}" for k, v in c["server_ms_by_role"].items())
+                      + f"), clients {c['client_ms']:.2f}; cores busy {c['cores_busy']:.2f}", flush=True)
         batcher.stop()
     if child:
         child.close()
@@ -301,12 +403,15 @@ def main(argv=None) -> int:
     result["table"] = [dict(zip(("batching", "workers", "clients_in", "clients"), k, strict=True), **v)
                        for k, v in rows.items()]
     arms = [(arm, w, m) for m in modes for w in workers for arm in ARMS if (arm, w, m, clients[0]) in rows]
-    name = {k: f"{k[0]}" + (f" x{k[1]}" if len(workers) > 1 else "") + (f" ({k[2]})" if len(modes) > 1 else "")
+    def worker_name(w: str) -> str:  # x2: two threads; p2: two processes
+        return f" {w}" if w.startswith("p") else f" x{w}"
+
+    name = {k: f"{k[0]}" + (worker_name(k[1]) if len(workers) > 1 else "") + (f" ({k[2]})" if len(modes) > 1 else "")
             for k in arms}
     ratios = [(k, ("off", k[1], k[2])) for k in arms if k[0] != "off" and ("off", k[1], k[2]) in arms]
     head = ["clients"] + [f"{name[k]}: actions/s | p50 / p99 ms | mean batch" for k in arms]
     head += [f"{name[k]} / {name[o]}" for k, o in ratios]
-    print(f"\n{'workers ' + a.workers if len(workers) == 1 else 'arm xN: N model workers'}; clients in "
+    print(f"\n{'workers ' + a.workers if len(workers) == 1 else 'xN: N worker threads, pN: N processes'}; clients in "
           f"{a.client_modes}\n")
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * (1 + 3 * len(arms) + len(ratios)))
@@ -326,6 +431,19 @@ def main(argv=None) -> int:
                 result.setdefault("repeat_ratios", {})[f"{name[k]} / {name[o]} @ {n}"] = [round(x, 3) for x in each]
             cells.append(cell)
         print("| " + " | ".join(cells) + " |")
+    print("\nCPU ms an action (this process's threads by role; the clients' own threads apart)\n")
+    roles = sorted({k for r in rows.values() for k in r["cpu"]["server_ms_by_role"]},
+                   key=lambda k: -max(r["cpu"]["server_ms_by_role"].get(k, 0.0) for r in rows.values()))
+    print("| arm | clients | server | " + " | ".join(roles) + " | clients' threads |")
+    print("|" + "---|" * (4 + len(roles)))
+    for k in arms:
+        for n in clients:
+            r = rows.get((*k, n))
+            if r:
+                c = r["cpu"]
+                print(f"| {name[k]} | {n} | {c['server_ms']:.2f} | "
+                      + " | ".join(f"{c['server_ms_by_role'].get(x, 0.0):.2f}" for x in roles)
+                      + f" | {c['client_ms']:.2f} |")
     total = sum(r["actions"] for r in result["runs"])
     errors = sum(r["errors"] for r in result["runs"])
     result.update(total_actions=total, total_errors=errors)

@@ -133,7 +133,8 @@ def test_split_role_calls_answer_as_one_by_one(agent, batcher):
     assert set(batcher.costs) == {"image", "stop", "ask", "ground"}  # measured by the fixture's warm-up
     with ServerThread(create_app(batcher, LIMITS)) as srv:
         info = json.loads(urllib.request.urlopen(srv.url + "/v1/info", timeout=30).read())["batching"]
-    assert info["workers"] == 2 and info["split"] and set(info["call_ms"]["stop"]) == {"1", "2", "4"}
+    assert info["workers"] == 2 and info["worker_kind"] == "thread" and info["split"]
+    assert set(info["call_ms"]["stop"]) == {"1", "2", "4"}
     costs = {1: 1.0, 2: 1.5, 4: 10.0}
     timings = {(r, b, 96): c for r in ("image", "stop", "ask", "ground") for b, c in costs.items()}
     split = Batcher(agent, max_batch=4, warmup="none", timings=timings)
@@ -287,9 +288,51 @@ def test_cli_serves_random_weights_of_a_config(tmp_path, tokenizer):
         info = c.info()
         assert info["model"] == "random0" and info["batching"]["max_batch"] == 2
         assert info["batching"]["batch_buckets"] == [1, 2] and info["batching"]["text_buckets"] == [48, 96]
+        assert info["batching"]["worker_kind"] == "process"  # the default on the CPU backend
         s = c.start(png(noise_image(32, 24)), REQUEST)
         assert s.action.kind in ("question", "box") and 0 <= s.action.p_yes <= 1
         s.close()
     finally:
         proc.terminate()
         proc.wait(30)
+
+
+def test_worker_processes_answer_as_the_agent_and_restart_after_a_crash(tiny_checkpoint, agent):
+    """`processes=1`: a spawned worker process (pinned to a core) answers as the agent does, also for
+    a query that brings its image's feature row instead of pixels; killed, it fails the query it had
+    and is started again, and the next query is answered."""
+    import functools
+    import signal
+
+    with pytest.raises(ValueError, match="agent_factory"):
+        Batcher(agent, max_batch=4, processes=1)
+    factory = functools.partial(Agent.load, tiny_checkpoint, max_batch=4, enc_buckets=(96,))
+    b = Batcher(agent, max_batch=4, max_wait_ms=50, warmup="single", processes=1, agent_factory=factory).start()
+    try:
+        assert b.ready.wait(300), b.error
+        assert b.workers == 1 and b.warmup_result["processes"] == 1
+        images = [noise_image(30 + 3 * k, 26, seed=70 + k) for k in range(3)]
+        turns = [(), (("is it the red one?", "yes"),), ()]
+        futures = [b.submit_future(Query("step", prepare_image(im), REQUEST, t))
+                   for im, t in zip(images, turns, strict=True)]
+        actions = [f.result(120) for f in futures]
+        for im, t, a in zip(images, turns, actions, strict=True):
+            want = agent.step(im, REQUEST, t)
+            assert a.kind == want.kind and a.p_yes == pytest.approx(want.p_yes, abs=1e-4)
+            if a.kind == "question":
+                assert a.question == want.text
+            else:
+                np.testing.assert_allclose(a.box, want.box, atol=0.02)
+        again = b.submit_future(Query("ground", prepare_image(images[0]), REQUEST, (), actions[0].features))
+        np.testing.assert_allclose(again.result(120).box, agent.ground(images[0], REQUEST), atol=0.02)
+
+        pid = b._procs[0].process.pid
+        os.kill(pid, signal.SIGKILL)
+        b._procs[0].process.join(30)
+        lost = b.submit_future(Query("step", prepare_image(images[1]), REQUEST))
+        with pytest.raises(RuntimeError, match="exited|gone"):
+            lost.result(300)
+        after = b.submit_future(Query("step", prepare_image(images[1]), REQUEST)).result(300)
+        assert after.kind == agent.step(images[1], REQUEST).kind and b._procs[0].process.pid != pid
+    finally:
+        b.stop()

@@ -4,4 +4,5 @@ import sys
 
 from sinvig_jax.serve.server import main
 
-sys.exit(main())
+if __name__ == "__main__":  # not when a worker process (spawn) imports it
+    sys.exit(main())

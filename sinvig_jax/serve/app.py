@@ -476,6 +476,7 @@ def create_app(batcher: Batcher, limits: Limits | None = None, *, api_key: str |
                 "batching": {"max_batch": batcher.max_batch, "max_wait_ms": batcher.max_wait_s * 1000,
                              "batch_buckets": list(batcher.warmup_batches()),
                              "text_buckets": list(agent.enc_buckets), "workers": batcher.workers,
+                             "worker_kind": "process" if batcher.processes else "thread",
                              "split": batcher.split and bool(batcher.costs),
                              "call_ms": {role: {str(b): round(1000 * c, 3) for b, c in sorted(costs.items())}
                                          for role, costs in batcher.costs.items()}},

@@ -1,4 +1,4 @@
-"""Dynamic batching: one model-worker thread owns the agent; request handlers enqueue queries.
+"""Dynamic batching: model workers (threads, or processes pinned to cores) own the agent; requests enqueue.
 
     batcher = Batcher(agent, max_batch=64, max_wait_ms=5)
     batcher.start()                                   # warms the agent up in the worker, then serves
@@ -26,6 +26,16 @@ call, and no device-side gathers, whose shapes would depend on the batch's make-
 `workers` threads each take a batch and answer it, so batches overlap: on a CPU most of a small
 batch's ops run on the thread that calls them, and one worker leaves the other core idle.
 
+`processes=N` (with `agent_factory`, a picklable function that builds the same agent) runs the model in
+N spawned worker processes instead, each pinned to one CPU core (round robin) and fed by a dispatcher
+thread here that gathers its batches as above and sends them over a pipe (the queries' text, image
+sizes, the pixels of images without a feature row yet, feature rows). On a CPU this serves more in
+both arms: two worker threads share XLA's intra-op pool, whose threads spin between a call's many
+small ops on the core the other worker needs, and the interpreter lock with the HTTP loop; pinned
+processes leave each call its core and keep both cores busy (BENCHMARKS.md, Service: +23% actions/s
+with batching, +55% without, at 32 clients). A worker process that dies fails the batch it had and is
+started again (its warm-up read from the compilation cache).
+
 A failing batch is retried query by query, so one bad query fails alone and the worker goes on.
 """
 
@@ -37,6 +47,8 @@ import concurrent.futures
 import contextlib
 import dataclasses
 import logging
+import multiprocessing
+import os
 import queue
 import threading
 import time
@@ -56,6 +68,115 @@ KINDS = ("step", "ground")
 
 def _gray(size: int) -> PreparedImage:
     return PreparedImage(Image.new("RGB", (size, size), (128, 128, 128)))
+
+
+class _WorkerImage(PreparedImage):
+    """An image as a worker process sees it: its size, and its model pixels where the image has no
+    feature row yet (the original image stays in the HTTP process)."""
+
+    def __init__(self, size: tuple[int, int], pixels: dict[int, np.ndarray]):
+        self._size, self._pixels, self.image = (int(size[0]), int(size[1])), pixels, None
+
+    @property
+    def width(self) -> int:
+        return self._size[0]
+
+    @property
+    def height(self) -> int:
+        return self._size[1]
+
+    def pixels(self, size: int) -> np.ndarray:
+        if size not in self._pixels:
+            raise RuntimeError("the worker process got a query without its image's pixels or features")
+        return self._pixels[size]
+
+
+def _process_main(conn, agent_factory: Callable[[], Agent], cpus: set[int] | None, options: dict,
+                  compile_cache: str | None) -> None:
+    """A worker process: pin to `cpus` (before JAX starts, so XLA sizes its pool to them), build the
+    agent, warm up, then answer each batch that comes down `conn` until None or EOF."""
+    if cpus and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, cpus)
+    try:
+        if compile_cache is not None:
+            from sinvig_jax.agent import use_compile_cache
+
+            use_compile_cache(compile_cache)
+        worker = Batcher(agent_factory(), **options)
+        worker._warm_up()
+        conn.send(("ready", (worker.warmup_result, worker.costs)))
+    except BaseException as e:  # noqa: BLE001 - reported to the parent, which reports readiness
+        log.exception("worker process failed to start")  # the traceback, on this process's stderr
+        conn.send(("error", RuntimeError(f"worker process failed to start: {type(e).__name__}: {e}")))
+        return
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        queries = [Query(kind, _WorkerImage(size, pixels), request, turns, feats)
+                   for kind, size, pixels, request, turns, feats in msg]
+        try:
+            reply = ("ok", worker._actions(queries))
+        except Exception as e:  # noqa: BLE001 - sent back: the parent retries query by query
+            reply = ("error", e)
+        try:
+            conn.send(reply)
+        except Exception as e:  # noqa: BLE001 - an exception that does not pickle
+            conn.send(("error", RuntimeError(f"{type(reply[1]).__name__}: {reply[1]}; ({e})")))
+
+
+class _WorkerProcess:
+    """One worker process and its pipe, seen from the dispatcher thread that feeds it."""
+
+    def __init__(self, index: int, agent_factory, cpus, options: dict, compile_cache: str | None):
+        ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked JAX state
+        self.index = index
+        self.conn, child = ctx.Pipe()
+        self.process = ctx.Process(target=_process_main, args=(child, agent_factory, cpus, options, compile_cache),
+                                   name=f"sinvig-model-process-{index}", daemon=True)
+        self.process.start()
+        child.close()
+
+    def wait_ready(self):
+        status, payload = self._recv()
+        if status != "ready":
+            raise payload
+        return payload
+
+    def _recv(self):
+        try:
+            return self.conn.recv()
+        except (EOFError, OSError) as e:
+            self.process.join(1.0)
+            raise RuntimeError(f"model worker process {self.index} exited (code {self.process.exitcode})") from e
+
+    def actions(self, batch: list[Query], image_size: int) -> list[tuple]:
+        msg = [(q.kind, (q.image.width, q.image.height),
+                {image_size: q.image.pixels(image_size)} if q.features is None else {},
+                q.request, q.turns, q.features) for q in batch]
+        try:
+            self.conn.send(msg)
+        except (BrokenPipeError, OSError) as e:
+            raise RuntimeError(f"model worker process {self.index} is gone (code {self.process.exitcode})") from e
+        status, payload = self._recv()
+        if status != "ok":
+            raise payload
+        return payload
+
+    def alive(self) -> bool:
+        return self.process.is_alive()
+
+    def close(self, timeout: float = 5.0) -> None:
+        with contextlib.suppress(OSError, BrokenPipeError):
+            self.conn.send(None)
+        self.process.join(timeout)
+        if self.process.is_alive():
+            self.process.terminate()
+            self.process.join(timeout)
+        self.conn.close()
 
 
 class _Arrival:
@@ -112,15 +233,25 @@ class Batcher:
 
     def __init__(self, agent: Agent, *, max_batch: int = 64, max_wait_ms: float = 5.0, max_queue: int = 1024,
                  warmup: str = "all", warmup_fn: Callable[[Agent], object] | None = None, split: bool = True,
-                 timings: dict[tuple[str, int, int], float] | None = None, workers: int = 1):
+                 timings: dict[tuple[str, int, int], float] | None = None, workers: int = 1,
+                 processes: int = 0, agent_factory: Callable[[], Agent] | None = None, pin: bool = True,
+                 compile_cache: str | None = None):
         if max_batch < 1 or max_batch > agent.max_batch:
             raise ValueError(f"max_batch must be in [1, {agent.max_batch}] (the agent's max_batch), got {max_batch}")
         if warmup not in ("all", "single", "none"):
             raise ValueError(f"warmup must be all, single or none, got {warmup!r}")
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
+        if processes < 0 or (processes and agent_factory is None):
+            raise ValueError(f"processes must be >= 0 and, when > 0, come with an agent_factory (got {processes})")
+        if processes and warmup_fn is not None:
+            raise ValueError("warmup_fn runs in this process: it cannot warm up worker processes")
         self.agent = agent
-        self.workers = int(workers)
+        self.processes = int(processes)
+        self.workers = self.processes or int(workers)
+        self._factory, self._pin, self._compile_cache = agent_factory, bool(pin), compile_cache
+        self._procs: list[_WorkerProcess] = []
+        self._timings = timings
         self._threads: list[threading.Thread] = []
         self._stats_lock = threading.Lock()
         self.max_batch = int(max_batch)
@@ -158,6 +289,8 @@ class Batcher:
         self._stopping.set()
         for t in self._threads:
             t.join(timeout)
+        for p in self._procs:
+            p.close()
         while True:  # whatever is still queued is cancelled, not left hanging
             try:
                 self._queue.get_nowait().future.cancel()
@@ -206,7 +339,59 @@ class Batcher:
         return await asyncio.wait_for(fut, timeout)
 
     # -- the worker ------------------------------------------------------------------------------------
+    def _process_options(self) -> dict:
+        """The worker processes' own Batcher: it plans and answers each batch, never gathers one."""
+        return {"max_batch": self.max_batch, "max_wait_ms": 0.0, "warmup": self.warmup, "split": self.split,
+                "timings": self._timings}
+
+    def _cpus(self, index: int) -> set[int] | None:
+        if not self._pin or not hasattr(os, "sched_getaffinity"):
+            return None
+        cpus = sorted(os.sched_getaffinity(0))
+        return {cpus[index % len(cpus)]}
+
+    def _spawn(self, index: int) -> _WorkerProcess:
+        return _WorkerProcess(index, self._factory, self._cpus(index), self._process_options(), self._compile_cache)
+
+    def _run_processes(self) -> None:
+        try:
+            procs = [self._spawn(k) for k in range(self.processes)]  # they warm up side by side
+            self._procs = procs
+            results = [p.wait_ready() for p in procs]
+        except BaseException as e:  # noqa: BLE001 - reported by readiness
+            log.exception("a worker process failed to start")
+            self.error = e
+            return
+        self.warmup_result, costs = results[0]
+        self.warmup_result = dict(self.warmup_result or {}, processes=self.processes)
+        if costs and not self.costs:
+            self.costs = costs
+        for k in range(1, self.processes):
+            t = threading.Thread(target=self._serve, args=(k,), name=f"sinvig-model-dispatch-{k}", daemon=True)
+            self._threads.append(t)
+            t.start()
+        self.ready.set()
+        self._serve(0)
+
+    def _remote(self, index: int) -> Callable[[list[Query]], list[tuple]]:
+        """The `_actions` of worker process `index`; a dead process fails its batch and starts again."""
+        def actions(batch: list[Query]) -> list[tuple]:
+            p = self._procs[index]
+            try:
+                return p.actions(batch, self.agent.image_size)
+            except RuntimeError:
+                if p.alive() or self._stopping.is_set():
+                    raise
+                log.error("model worker process %d died (code %s); starting it again", index, p.process.exitcode)
+                p.close(1.0)
+                self._procs[index] = fresh = self._spawn(index)
+                fresh.wait_ready()
+                raise
+        return actions
+
     def _run(self) -> None:
+        if self.processes:
+            return self._run_processes()
         try:
             self._warm_up()
         except BaseException as e:  # noqa: BLE001 - reported by readiness; the worker must not die silently
@@ -222,7 +407,8 @@ class Batcher:
         self.ready.set()
         self._serve()
 
-    def _serve(self) -> None:
+    def _serve(self, process: int | None = None) -> None:
+        actions = self._actions if process is None else self._remote(process)
         while not self._stopping.is_set():
             try:
                 first = self._queue.get(timeout=0.1)
@@ -245,7 +431,7 @@ class Batcher:
                     pass
             batch = [q for q in batch if q.future.set_running_or_notify_cancel()]  # drops timed-out queries
             if batch:
-                self._answer(batch)
+                self._answer(batch, actions)
 
     def _warm_up(self) -> None:
         if self._warmup_fn is not None:
@@ -288,10 +474,11 @@ class Batcher:
         feats = self.agent.image_features([_gray(self.agent.image_size)]).feats
         return feats.sharding if feats.committed else False
 
-    def _answer(self, batch: list[Query]) -> None:
+    def _answer(self, batch: list[Query], answer: Callable[[list[Query]], list[tuple]] | None = None) -> None:
+        answer = answer or self._actions
         t0 = time.perf_counter()
         try:
-            actions = self._actions(batch)
+            actions = answer(batch)
         except Exception as e:  # noqa: BLE001
             if len(batch) == 1:
                 with self._stats_lock:
@@ -299,7 +486,7 @@ class Batcher:
                 batch[0].future.set_exception(e)
                 return
             for q in batch:  # isolate the query that fails
-                self._answer([q])
+                self._answer([q], answer)
             return
         model_s = time.perf_counter() - t0
         with self._stats_lock:

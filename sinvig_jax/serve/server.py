@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import logging
 import os
 import socket
@@ -45,8 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--max_batch", type=int, default=64, help="queries per batched call; 1 switches batching off")
     p.add_argument("--max_wait_ms", type=float, default=5.0, help="how long the worker gathers a batch")
-    p.add_argument("--workers", type=int, default=2, help="model-worker threads, each answering its own batch: "
-                   "on a CPU one batch's small ops run mostly on one core, so 2 use both of 2 cores")
+    p.add_argument("--workers", type=int, default=2, help="model workers, each answering its own batch")
+    p.add_argument("--worker_kind", default="auto", choices=["auto", "thread", "process"],
+                   help="process: each worker a spawned process pinned to a CPU core, loading the agent itself "
+                   "(on a CPU host this is what makes batching pay: BENCHMARKS.md, Service); thread: threads "
+                   "sharing this process's agent (an accelerator's); auto: process on the CPU backend")
     p.add_argument("--no_split", action="store_true", help="pad each role call to one batch bucket instead of "
                    "splitting it into the bucketed calls that the warm-up's timings make cheapest")
     p.add_argument("--max_queue", type=int, default=1024, help="queued queries beyond which requests get 503")
@@ -154,6 +158,7 @@ class ServerThread:
 
 
 def _main(a: argparse.Namespace) -> int:
+    import jax
     import uvicorn
 
     from sinvig_jax.agent import use_compile_cache
@@ -171,9 +176,15 @@ def _main(a: argparse.Namespace) -> int:
     agent = load_agent(a)
     log.info("loaded %s in %.1f s (beam %d, stop threshold %g, at most %d questions)", agent.name,
              time.perf_counter() - t0, agent.beam_size, agent.stop_threshold, agent.max_turns)
+    if a.workers < 1:
+        raise cli.UserError(f"--workers must be >= 1, got {a.workers}")
+    kind = a.worker_kind if a.worker_kind != "auto" else "process" if jax.default_backend() == "cpu" else "thread"
+    processes = {"processes": a.workers, "agent_factory": functools.partial(load_agent, a),
+                 "compile_cache": use_compile_cache(a.compile_cache)} if kind == "process" else {}
+    log.info("model workers: %d (%s)", a.workers, "processes pinned to cores" if processes else "threads")
     batcher = Batcher(agent, max_batch=max(1, a.max_batch) if not a.batch_buckets else agent.max_batch,
                       max_wait_ms=a.max_wait_ms, max_queue=a.max_queue, warmup=a.warmup, workers=a.workers,
-                      split=not a.no_split).start()
+                      split=not a.no_split, **processes).start()
     app = create_app(batcher, limits, api_key=a.api_key)
 
     def announce():
