@@ -17,6 +17,7 @@ if [ ! -f "$TOK" ]; then  # the tabletop world's tokenizer, as launch/tabletop_r
   python -m sinvig_jax.tokenizer --corpus data/tabletop/corpus.txt --out "$TOK" --vocab_size 1536
 fi
 # Three batch buckets x four text buckets x three roles: 39 programs to compile at load (cached on disk
-# for the next start); more buckets pad less and compile longer.
+# for the next start); more buckets pad less and compile longer. Worker threads share the one copy of
+# the weights on the accelerator (worker processes, the CPU backend's default, would each hold one).
 exec python -m sinvig_jax.serve --random_config configs/sinvig_huge.py --tokenizer "$TOK" \
-  --max_batch 64 --batch_buckets 1,8,64 --text_buckets 64,128,256,512 --max_wait_ms 5 "$@"
+  --max_batch 64 --batch_buckets 1,8,64 --text_buckets 64,128,256,512 --max_wait_ms 5 --worker_kind thread "$@"
