@@ -49,7 +49,8 @@ ARMS = ("on", "pad", "off")
 # this process's threads by role, first match wins: (role, the Python thread name's or the OS thread
 # name's prefix); Python threads are named by threading, XLA's by the OS ('tf_XLAEigen' is its
 # intra-op pool, unnamed native threads keep the process's name)
-THREAD_ROLES = (("model workers", "sinvig-model-worker"), ("XLA intra-op pool", "tf_XLAEigen"),
+THREAD_ROLES = (("model workers", "sinvig-model-worker"), ("dispatchers", "sinvig-model-dispatch"),
+                ("XLA intra-op pool", "tf_XLAEigen"),
                 ("HTTP event loop", "sinvig-http"), ("request threads", "AnyIO worker thread"),
                 ("client threads", "client_"))
 MODES = ("thread", "process")
@@ -70,7 +71,7 @@ def parse_args(argv=None):
     p.add_argument("--actions", type=int, default=300, help="actions per (arm, clients) run")
     p.add_argument("--max_seconds", type=float, default=240.0, help="time bound per run")
     p.add_argument("--workers", default="2", help="model workers per service: N threads, or pN worker processes "
-                   "(`serve --worker_processes`, each pinned to a core); a list runs each arm at each")
+                   "(`serve --worker_kind process`, each pinned to its cores); a list runs each arm at each")
     p.add_argument("--client_modes", default="thread", help="where the client threads run: thread (in the "
                    "server's process) or process (one spawned process); a list runs each arm in each")
     p.add_argument("--repeats", type=int, default=1, help="run the arms this many times, interleaved (A/B against "

@@ -299,8 +299,8 @@ def test_cli_serves_random_weights_of_a_config(tmp_path, tokenizer):
 
 def test_worker_processes_answer_as_the_agent_and_restart_after_a_crash(tiny_checkpoint, agent):
     """`processes=1`: a spawned worker process (pinned to a core) answers as the agent does, also for
-    a query that brings its image's feature row instead of pixels; killed, it fails the query it had
-    and is started again, and the next query is answered."""
+    a query that brings its image's feature row instead of pixels; killed, it is started again and the
+    next query is answered by the new one."""
     import functools
     import signal
 
@@ -309,7 +309,10 @@ def test_worker_processes_answer_as_the_agent_and_restart_after_a_crash(tiny_che
     factory = functools.partial(Agent.load, tiny_checkpoint, max_batch=4, enc_buckets=(96,))
     b = Batcher(agent, max_batch=4, max_wait_ms=50, warmup="single", processes=1, agent_factory=factory).start()
     try:
-        assert b.ready.wait(300), b.error
+        deadline = time.monotonic() + 300
+        while not b.ready.wait(0.5) and b.error is None:
+            assert time.monotonic() < deadline
+        assert b.error is None, b.error
         assert b.workers == 1 and b.warmup_result["processes"] == 1
         images = [noise_image(30 + 3 * k, 26, seed=70 + k) for k in range(3)]
         turns = [(), (("is it the red one?", "yes"),), ()]
@@ -329,10 +332,8 @@ def test_worker_processes_answer_as_the_agent_and_restart_after_a_crash(tiny_che
         pid = b._procs[0].process.pid
         os.kill(pid, signal.SIGKILL)
         b._procs[0].process.join(30)
-        lost = b.submit_future(Query("step", prepare_image(images[1]), REQUEST))
-        with pytest.raises(RuntimeError, match="exited|gone"):
-            lost.result(300)
-        after = b.submit_future(Query("step", prepare_image(images[1]), REQUEST)).result(300)
-        assert after.kind == agent.step(images[1], REQUEST).kind and b._procs[0].process.pid != pid
+        after = b.submit_future(Query("step", prepare_image(images[1]), REQUEST, turns[1])).result(300)
+        assert after.kind == actions[1].kind and after.p_yes == pytest.approx(actions[1].p_yes, abs=1e-4)
+        assert b._procs[0].process.pid != pid and b.error is None
     finally:
         b.stop()

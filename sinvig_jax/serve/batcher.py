@@ -33,8 +33,10 @@ sizes, the pixels of images without a feature row yet, feature rows). On a CPU t
 both arms: two worker threads share XLA's intra-op pool, whose threads spin between a call's many
 small ops on the core the other worker needs, and the interpreter lock with the HTTP loop; pinned
 processes leave each call its core and keep both cores busy (BENCHMARKS.md, Service: +23% actions/s
-with batching, +55% without, at 32 clients). A worker process that dies fails the batch it had and is
-started again (its warm-up read from the compilation cache).
+with batching, +55% without, at 32 clients). A worker process that dies is started again (its warm-up
+read from the compilation cache, given `compile_cache`); the batch it died with fails and its queries
+are retried one by one on the new one. Each must load the agent the service announces (its name, with
+the checkpoint's step): serve a workdir that training no longer writes to.
 
 A failing batch is retried query by query, so one bad query fails alone and the worker goes on.
 """
@@ -104,7 +106,7 @@ def _process_main(conn, agent_factory: Callable[[], Agent], cpus: set[int] | Non
             use_compile_cache(compile_cache)
         worker = Batcher(agent_factory(), **options)
         worker._warm_up()
-        conn.send(("ready", (worker.warmup_result, worker.costs)))
+        conn.send(("ready", (worker.agent.name, worker.warmup_result, worker.costs)))
     except BaseException as e:  # noqa: BLE001 - reported to the parent, which reports readiness
         log.exception("worker process failed to start")  # the traceback, on this process's stderr
         conn.send(("error", RuntimeError(f"worker process failed to start: {type(e).__name__}: {e}")))
@@ -134,17 +136,26 @@ class _WorkerProcess:
     def __init__(self, index: int, agent_factory, cpus, options: dict, compile_cache: str | None):
         ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked JAX state
         self.index = index
+        self.ready = False
+        self._lock = threading.Lock()  # one exchange on the pipe at a time (a dispatcher's, or close's)
         self.conn, child = ctx.Pipe()
         self.process = ctx.Process(target=_process_main, args=(child, agent_factory, cpus, options, compile_cache),
                                    name=f"sinvig-model-process-{index}", daemon=True)
         self.process.start()
         child.close()
 
-    def wait_ready(self):
+    def wait_ready(self, name: str):
+        """Waits for the warm-up; (warm-up result, costs). The process must have loaded the agent named
+        `name` (a workdir whose latest step moved on since the service loaded it would not be)."""
         status, payload = self._recv()
         if status != "ready":
             raise payload
-        return payload
+        loaded, warmup, costs = payload
+        if loaded != name:
+            raise RuntimeError(f"model worker process {self.index} loaded {loaded!r}, the service serves {name!r} "
+                               "(the checkpoint changed under the service?)")
+        self.ready = True
+        return warmup, costs
 
     def _recv(self):
         try:
@@ -157,11 +168,12 @@ class _WorkerProcess:
         msg = [(q.kind, (q.image.width, q.image.height),
                 {image_size: q.image.pixels(image_size)} if q.features is None else {},
                 q.request, q.turns, q.features) for q in batch]
-        try:
-            self.conn.send(msg)
-        except (BrokenPipeError, OSError) as e:
-            raise RuntimeError(f"model worker process {self.index} is gone (code {self.process.exitcode})") from e
-        status, payload = self._recv()
+        with self._lock:
+            try:
+                self.conn.send(msg)
+            except (BrokenPipeError, OSError) as e:
+                raise RuntimeError(f"model worker process {self.index} is gone (code {self.process.exitcode})") from e
+            status, payload = self._recv()
         if status != "ok":
             raise payload
         return payload
@@ -170,8 +182,14 @@ class _WorkerProcess:
         return self.process.is_alive()
 
     def close(self, timeout: float = 5.0) -> None:
-        with contextlib.suppress(OSError, BrokenPipeError):
-            self.conn.send(None)
+        if not self.ready:  # still warming up (or failed): nothing to finish
+            self.process.terminate()
+        elif self._lock.acquire(timeout=timeout):  # else a dispatcher is stuck in an exchange: terminate
+            try:
+                with contextlib.suppress(OSError, BrokenPipeError):
+                    self.conn.send(None)
+            finally:
+                self._lock.release()
         self.process.join(timeout)
         if self.process.is_alive():
             self.process.terminate()
@@ -287,9 +305,12 @@ class Batcher:
 
     def stop(self, timeout: float = 10.0) -> None:
         self._stopping.set()
+        for p in list(self._procs):
+            if not p.ready:  # warming up: no batch to finish
+                p.close(1.0)
         for t in self._threads:
             t.join(timeout)
-        for p in self._procs:
+        for p in list(self._procs):
             p.close()
         while True:  # whatever is still queued is cancelled, not left hanging
             try:
@@ -345,22 +366,33 @@ class Batcher:
                 "timings": self._timings}
 
     def _cpus(self, index: int) -> set[int] | None:
+        """Worker process `index`'s cores: an equal slice of this process's (one core each on 2 cores with
+        2 workers), or one core, round robin, when there are more workers than cores."""
         if not self._pin or not hasattr(os, "sched_getaffinity"):
             return None
         cpus = sorted(os.sched_getaffinity(0))
-        return {cpus[index % len(cpus)]}
+        if self.processes > len(cpus):
+            return {cpus[index % len(cpus)]}
+        per = len(cpus) // self.processes
+        return set(cpus[index * per:(index + 1) * per])
 
     def _spawn(self, index: int) -> _WorkerProcess:
         return _WorkerProcess(index, self._factory, self._cpus(index), self._process_options(), self._compile_cache)
 
     def _run_processes(self) -> None:
+        threading.current_thread().name = "sinvig-model-dispatch-0"
         try:
-            procs = [self._spawn(k) for k in range(self.processes)]  # they warm up side by side
-            self._procs = procs
-            results = [p.wait_ready() for p in procs]
+            for k in range(self.processes):  # they warm up side by side
+                self._procs.append(self._spawn(k))
+            results = [p.wait_ready(self.agent.name) for p in self._procs]
         except BaseException as e:  # noqa: BLE001 - reported by readiness
-            log.exception("a worker process failed to start")
-            self.error = e
+            if not self._stopping.is_set():
+                log.exception("a worker process failed to start")
+                self.error = e
+            for p in self._procs:
+                p.close(1.0)
+            return
+        if self._stopping.is_set():
             return
         self.warmup_result, costs = results[0]
         self.warmup_result = dict(self.warmup_result or {}, processes=self.processes)
@@ -373,20 +405,41 @@ class Batcher:
         self.ready.set()
         self._serve(0)
 
-    def _remote(self, index: int) -> Callable[[list[Query]], list[tuple]]:
-        """The `_actions` of worker process `index`; a dead process fails its batch and starts again."""
-        def actions(batch: list[Query]) -> list[tuple]:
-            p = self._procs[index]
+    MAX_RESTARTS = 3  # failed restarts of one worker process in a row before the service is not ready
+
+    def _restart(self, index: int) -> _WorkerProcess:
+        """A fresh worker process in place of dead `index`; after MAX_RESTARTS failures in a row the
+        batcher reports the error (readiness 503) and answers every query with it."""
+        old = self._procs[index]
+        log.error("model worker process %d is dead (exit code %s); starting it again", index, old.process.exitcode)
+        old.close(1.0)
+        for attempt in range(1, self.MAX_RESTARTS + 1):
+            if self._stopping.is_set():
+                raise RuntimeError("the model workers are stopping")
+            fresh = self._spawn(index)
+            self._procs[index] = fresh
             try:
-                return p.actions(batch, self.agent.image_size)
-            except RuntimeError:
-                if p.alive() or self._stopping.is_set():
-                    raise
-                log.error("model worker process %d died (code %s); starting it again", index, p.process.exitcode)
-                p.close(1.0)
-                self._procs[index] = fresh = self._spawn(index)
-                fresh.wait_ready()
-                raise
+                fresh.wait_ready(self.agent.name)
+                return fresh
+            except RuntimeError as e:
+                log.error("restart %d of model worker process %d failed: %s", attempt, index, e)
+                fresh.close(1.0)
+                last = e
+        self.error = RuntimeError(f"model worker process {index} failed to restart {self.MAX_RESTARTS} times: {last}")
+        self.ready.clear()
+        raise self.error
+
+    def _remote(self, index: int) -> Callable[[list[Query]], list[tuple]]:
+        """The `_actions` of worker process `index`. A dead process is started again before the next
+        batch is sent; the batch it died with fails, and `_answer` retries its queries one by one (on
+        the new process)."""
+        def actions(batch: list[Query]) -> list[tuple]:
+            if self.error is not None:
+                raise self.error
+            p = self._procs[index]
+            if not p.alive():
+                p = self._restart(index)
+            return p.actions(batch, self.agent.image_size)
         return actions
 
     def _run(self) -> None:
