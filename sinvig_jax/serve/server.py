@@ -48,9 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max_wait_ms", type=float, default=5.0, help="how long the worker gathers a batch")
     p.add_argument("--workers", type=int, default=2, help="model workers, each answering its own batch")
     p.add_argument("--worker_kind", default="auto", choices=["auto", "thread", "process"],
-                   help="process: each worker a spawned process pinned to a CPU core, loading the agent itself "
-                   "(on a CPU host this is what makes batching pay: BENCHMARKS.md, Service); thread: threads "
-                   "sharing this process's agent (an accelerator's); auto: process on the CPU backend")
+                   help="process: each worker a spawned process pinned to an equal share of the CPU cores, "
+                   "loading the agent itself (on the 2-core CPU of BENCHMARKS.md, Service, it serves more "
+                   "actions/s than threads, batching on or off); thread: threads sharing this process's "
+                   "agent (an accelerator's); auto: process on the CPU backend")
     p.add_argument("--no_split", action="store_true", help="pad each role call to one batch bucket instead of "
                    "splitting it into the bucketed calls that the warm-up's timings make cheapest")
     p.add_argument("--max_queue", type=int, default=1024, help="queued queries beyond which requests get 503")
