@@ -52,6 +52,7 @@ import logging
 import multiprocessing
 import os
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -96,7 +97,16 @@ class _WorkerImage(PreparedImage):
 def _process_main(conn, agent_factory: Callable[[], Agent], cpus: set[int] | None, options: dict,
                   compile_cache: str | None) -> None:
     """A worker process: pin to `cpus` (before JAX starts, so XLA sizes its pool to them), build the
-    agent, warm up, then answer each batch that comes down `conn` until None or EOF."""
+    agent, warm up, then answer each batch that comes down `conn` until None or EOF. On Linux it is
+    killed when the thread that started it ends (prctl PR_SET_PDEATHSIG): a server that dies, or is
+    stopped by a signal that skips its clean-up (uvicorn re-raises SIGTERM after its shutdown), leaves
+    no worker behind."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # 1 = PR_SET_PDEATHSIG
     if cpus and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, cpus)
     try:
@@ -106,10 +116,14 @@ def _process_main(conn, agent_factory: Callable[[], Agent], cpus: set[int] | Non
             use_compile_cache(compile_cache)
         worker = Batcher(agent_factory(), **options)
         worker._warm_up()
-        conn.send(("ready", (worker.agent.name, worker.warmup_result, worker.costs)))
     except BaseException as e:  # noqa: BLE001 - reported to the parent, which reports readiness
         log.exception("worker process failed to start")  # the traceback, on this process's stderr
-        conn.send(("error", RuntimeError(f"worker process failed to start: {type(e).__name__}: {e}")))
+        with contextlib.suppress(OSError):  # the parent may be gone
+            conn.send(("error", RuntimeError(f"worker process failed to start: {type(e).__name__}: {e}")))
+        return
+    try:
+        conn.send(("ready", (worker.agent.name, worker.warmup_result, worker.costs)))
+    except OSError:  # the parent stopped (or died) during the warm-up
         return
     while True:
         try:
@@ -182,17 +196,20 @@ class _WorkerProcess:
         return self.process.is_alive()
 
     def close(self, timeout: float = 5.0) -> None:
-        if not self.ready:  # still warming up (or failed): nothing to finish
-            self.process.terminate()
-        elif self._lock.acquire(timeout=timeout):  # else a dispatcher is stuck in an exchange: terminate
+        """Ends the process: None down the pipe (it finishes its batch and exits), else a kill. A
+        process still warming up is killed at once: it holds nothing to finish, and SIGTERM may be
+        caught by a library's handler while it compiles."""
+        if not self.ready:
+            self.process.kill()
+        elif self._lock.acquire(timeout=timeout):  # else a dispatcher is stuck in an exchange
             try:
-                with contextlib.suppress(OSError, BrokenPipeError):
+                with contextlib.suppress(OSError):
                     self.conn.send(None)
             finally:
                 self._lock.release()
         self.process.join(timeout)
         if self.process.is_alive():
-            self.process.terminate()
+            self.process.kill()
             self.process.join(timeout)
         self.conn.close()
 
@@ -381,9 +398,11 @@ class Batcher:
 
     def _run_processes(self) -> None:
         threading.current_thread().name = "sinvig-model-dispatch-0"
-        try:
-            for k in range(self.processes):  # they warm up side by side
-                self._procs.append(self._spawn(k))
+        try:  # side by side, each on its own cores: a read of the compilation cache, or a compile, per
+            # program and process (one after the other would double the wait)
+            for k in range(self.processes):
+                if not self._stopping.is_set():
+                    self._procs.append(self._spawn(k))
             results = [p.wait_ready(self.agent.name) for p in self._procs]
         except BaseException as e:  # noqa: BLE001 - reported by readiness
             if not self._stopping.is_set():
@@ -392,7 +411,9 @@ class Batcher:
             for p in self._procs:
                 p.close(1.0)
             return
-        if self._stopping.is_set():
+        if self._stopping.is_set():  # stop() came during the warm-up: close any it did not see
+            for p in self._procs:
+                p.close(1.0)
             return
         self.warmup_result, costs = results[0]
         self.warmup_result = dict(self.warmup_result or {}, processes=self.processes)
@@ -493,7 +514,8 @@ class Batcher:
             batches = (1,) if self.warmup == "single" else self.warmup_batches()
             timings: dict[tuple[str, int, int], float] = {}
             self.warmup_result = self.agent.warm_up(batch_sizes=batches, progress=log.info,
-                                                    timings=timings if self.split and self.max_batch > 1 else None)
+                                                    timings=timings if self.split and self.max_batch > 1
+                                                    and not self.costs else None)
             log.info("warm-up: %d programs in %.1f s", self.warmup_result["programs"], self.warmup_result["seconds"])
             if timings and not self.costs:
                 self._set_costs(timings)
