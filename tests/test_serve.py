@@ -300,7 +300,7 @@ def test_cli_serves_random_weights_of_a_config(tmp_path, tokenizer):
 def test_worker_processes_answer_as_the_agent_and_restart_after_a_crash(tiny_checkpoint, agent):
     """`processes=1`: a spawned worker process (pinned to a core) answers as the agent does, also for
     a query that brings its image's feature row instead of pixels; killed, it is started again and the
-    next query is answered by the new one."""
+    next query is answered by the new one; hung (SIGSTOP), it is killed after `batch_timeout_s`."""
     import functools
     import signal
 
@@ -334,6 +334,15 @@ def test_worker_processes_answer_as_the_agent_and_restart_after_a_crash(tiny_che
         b._procs[0].process.join(30)
         after = b.submit_future(Query("step", prepare_image(images[1]), REQUEST, turns[1])).result(300)
         assert after.kind == actions[1].kind and after.p_yes == pytest.approx(actions[1].p_yes, abs=1e-4)
+        assert b._procs[0].process.pid != pid and b.error is None
+
+        b.batch_timeout_s = 2.0  # a hung worker (stopped): killed after the bound, the next query restarts it
+        pid = b._procs[0].process.pid
+        os.kill(pid, signal.SIGSTOP)
+        with pytest.raises(RuntimeError, match="did not answer"):
+            b.submit_future(Query("step", prepare_image(images[2]), REQUEST)).result(120)
+        b.batch_timeout_s = 300.0
+        assert b.submit_future(Query("step", prepare_image(images[2]), REQUEST)).result(300).kind == actions[2].kind
         assert b._procs[0].process.pid != pid and b.error is None
     finally:
         b.stop()

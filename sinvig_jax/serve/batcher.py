@@ -36,7 +36,8 @@ processes leave each call its core and keep both cores busy (BENCHMARKS.md, Serv
 with batching, +55% without, at 32 clients). A worker process that dies is started again (its warm-up
 read from the compilation cache, given `compile_cache`); the batch it died with fails and its queries
 are retried one by one on the new one. Each must load the agent the service announces (its name, with
-the checkpoint's step): serve a workdir that training no longer writes to.
+the checkpoint's step): serve a workdir that training no longer writes to. One that does not answer a
+batch within `batch_timeout_s` is killed, and the same follows.
 
 A failing batch is retried query by query, so one bad query fails alone and the worker goes on.
 """
@@ -178,7 +179,8 @@ class _WorkerProcess:
             self.process.join(1.0)
             raise RuntimeError(f"model worker process {self.index} exited (code {self.process.exitcode})") from e
 
-    def actions(self, batch: list[Query], image_size: int) -> list[tuple]:
+    def actions(self, batch: list[Query], image_size: int, timeout: float | None = None) -> list[tuple]:
+        """The batch's actions; a process that does not answer within `timeout` s is killed (RuntimeError)."""
         msg = [(q.kind, (q.image.width, q.image.height),
                 {image_size: q.image.pixels(image_size)} if q.features is None else {},
                 q.request, q.turns, q.features) for q in batch]
@@ -187,6 +189,11 @@ class _WorkerProcess:
                 self.conn.send(msg)
             except (BrokenPipeError, OSError) as e:
                 raise RuntimeError(f"model worker process {self.index} is gone (code {self.process.exitcode})") from e
+            if timeout is not None and not self.conn.poll(timeout):
+                self.process.kill()  # hung: the next batch starts a new one
+                self.process.join(5.0)
+                raise RuntimeError(f"model worker process {self.index} did not answer a batch of {len(batch)} within "
+                                   f"{timeout:g} s; it was killed")
             status, payload = self._recv()
         if status != "ok":
             raise payload
@@ -270,7 +277,7 @@ class Batcher:
                  warmup: str = "all", warmup_fn: Callable[[Agent], object] | None = None, split: bool = True,
                  timings: dict[tuple[str, int, int], float] | None = None, workers: int = 1,
                  processes: int = 0, agent_factory: Callable[[], Agent] | None = None, pin: bool = True,
-                 compile_cache: str | None = None):
+                 compile_cache: str | None = None, batch_timeout_s: float = 300.0):
         if max_batch < 1 or max_batch > agent.max_batch:
             raise ValueError(f"max_batch must be in [1, {agent.max_batch}] (the agent's max_batch), got {max_batch}")
         if warmup not in ("all", "single", "none"):
@@ -285,6 +292,7 @@ class Batcher:
         self.processes = int(processes)
         self.workers = self.processes or int(workers)
         self._factory, self._pin, self._compile_cache = agent_factory, bool(pin), compile_cache
+        self.batch_timeout_s = float(batch_timeout_s)  # a worker process's bound on one batch (compiles included)
         self._procs: list[_WorkerProcess] = []
         self._timings = timings
         self._threads: list[threading.Thread] = []
@@ -460,7 +468,7 @@ class Batcher:
             p = self._procs[index]
             if not p.alive():
                 p = self._restart(index)
-            return p.actions(batch, self.agent.image_size)
+            return p.actions(batch, self.agent.image_size, self.batch_timeout_s)
         return actions
 
     def _run(self) -> None:

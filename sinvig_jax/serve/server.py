@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "loading the agent itself (on the 2-core CPU of BENCHMARKS.md, Service, it serves more "
                    "actions/s than threads, batching on or off); thread: threads sharing this process's "
                    "agent (an accelerator's); auto: process on the CPU backend")
+    p.add_argument("--batch_timeout_s", type=float, default=300.0, help="a worker process that does not answer "
+                   "a batch within this (compiles included, with --warmup none) is killed and started again")
     p.add_argument("--no_split", action="store_true", help="pad each role call to one batch bucket instead of "
                    "splitting it into the bucketed calls that the warm-up's timings make cheapest")
     p.add_argument("--max_queue", type=int, default=1024, help="queued queries beyond which requests get 503")
@@ -180,8 +182,11 @@ def _main(a: argparse.Namespace) -> int:
     if a.workers < 1:
         raise cli.UserError(f"--workers must be >= 1, got {a.workers}")
     kind = a.worker_kind if a.worker_kind != "auto" else "process" if jax.default_backend() == "cpu" else "thread"
+    if a.batch_timeout_s <= 0:
+        raise cli.UserError(f"--batch_timeout_s must be > 0, got {a.batch_timeout_s}")
     processes = {"processes": a.workers, "agent_factory": functools.partial(load_agent, a),
-                 "compile_cache": use_compile_cache(a.compile_cache)} if kind == "process" else {}
+                 "compile_cache": use_compile_cache(a.compile_cache),
+                 "batch_timeout_s": a.batch_timeout_s} if kind == "process" else {}
     log.info("model workers: %d (%s)", a.workers, "processes pinned to cores" if processes else "threads")
     batcher = Batcher(agent, max_batch=max(1, a.max_batch) if not a.batch_buckets else agent.max_batch,
                       max_wait_ms=a.max_wait_ms, max_queue=a.max_queue, warmup=a.warmup, workers=a.workers,
