@@ -1,8 +1,9 @@
 """The HTTP service over real HTTP on loopback, on the tiny checkpoint: a session's actions are the
 agent's own (question, box, correction), concurrent sessions are answered in shared batches with the
 same results, one-shot grounding and its correction, every kind of bad input gets its 4xx and the
-server goes on, the API key, no compile after the warm-up, and the command line (startup error;
-random weights of a config, the path launch/serve_huge.sh takes)."""
+server goes on, the API key, no compile after the warm-up, the command line (startup error;
+random weights of a config, the path launch/serve_huge.sh takes, in worker processes), and a worker
+process's answers, restart after a crash and bound on a hang."""
 
 import concurrent.futures
 import io
