@@ -32,8 +32,8 @@ thread here that gathers its batches as above and sends them over a pipe (the qu
 sizes, the pixels of images without a feature row yet, feature rows). On a CPU this serves more in
 both arms: two worker threads share XLA's intra-op pool, whose threads spin between a call's many
 small ops on the core the other worker needs, and the interpreter lock with the HTTP loop; pinned
-processes leave each call its core and keep both cores busy (BENCHMARKS.md, Service: +23% actions/s
-with batching, +55% without, at 32 clients). A worker process that dies is started again (its warm-up
+processes leave each call its core and keep both cores busy (BENCHMARKS.md, Service: +2-23% actions/s
+with batching, +35-55% without, at 32 clients, in two runs). A worker process that dies is started again (its warm-up
 read from the compilation cache, given `compile_cache`); the batch it died with fails and its queries
 are retried one by one on the new one. Each must load the agent the service announces (its name, with
 the checkpoint's step): serve a workdir that training no longer writes to. One that does not answer a
