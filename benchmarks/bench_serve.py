@@ -118,36 +118,38 @@ def load_dialogues(a) -> list[tuple[bytes, str, object]]:
     return recs
 
 
+def _stat(path: str) -> tuple[str, float] | None:
+    """(name, CPU seconds) from a /proc stat file, None if it is gone (the thread or process ended)."""
+    try:
+        with open(path) as f:
+            stat = f.read()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2:].split()
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    return stat[stat.index("(") + 1:stat.rindex(")")], (int(fields[11]) + int(fields[12])) / tick
+
+
 def thread_cpu(worker_pids: Sequence[int] = ()) -> dict[int, tuple[str, float]]:
     """{thread id: (role, CPU seconds so far)} of this process's threads, and of each worker process
-    (all its threads) in `worker_pids` (empty off Linux)."""
+    (all its threads, keyed -pid) in `worker_pids` (empty off Linux)."""
     python_names = {t.native_id: t.name for t in threading.enumerate()}
-    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
     out = {}
     try:
-        tids = os.listdir("/proc/self/task")
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
     except OSError:
         return out
     for tid in tids:
-        try:
-            with open(f"/proc/self/task/{tid}/stat") as f:
-                stat = f.read()
-        except OSError:  # the thread ended
+        if (st := _stat(f"/proc/self/task/{tid}/stat")) is None:
             continue
-        fields = stat[stat.rindex(")") + 2:].split()
-        name = python_names.get(int(tid)) or stat[stat.index("(") + 1:stat.rindex(")")]
+        name = python_names.get(tid) or st[0]
         role = next((r for r, prefix in THREAD_ROLES if name.startswith(prefix)), None)
         if role is None:
-            role = "other Python threads" if int(tid) in python_names else "XLA's other native threads"
-        out[int(tid)] = (role, (int(fields[11]) + int(fields[12])) / tick)
+            role = "other Python threads" if tid in python_names else "XLA's other native threads"
+        out[tid] = (role, st[1])
     for pid in worker_pids:
-        try:
-            with open(f"/proc/{pid}/stat") as f:
-                stat = f.read()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2:].split()
-        out[-pid] = ("worker processes", (int(fields[11]) + int(fields[12])) / tick)
+        if (st := _stat(f"/proc/{pid}/stat")) is not None:
+            out[-pid] = ("worker processes", st[1])
     return out
 
 
@@ -277,11 +279,11 @@ def pooled(runs: list[dict]) -> dict:
     sizes = [x for r in runs for x in r["batch_sizes"]]
     seconds = sum(r["seconds"] for r in runs)
     actions = sum(r["actions"] for r in runs)
-    roles: dict[str, float] = {}
+    roles: dict[str, float] = {}  # each run's ms an action, weighted by its actions
     for r in runs:
         for k, v in r["cpu"]["server_ms_by_role"].items():
             roles[k] = roles.get(k, 0.0) + v * r["actions"] / max(actions, 1)
-    cpu = {"server_ms": sum(r["cpu"]["server_ms"] * r["actions"] for r in runs) / max(actions, 1),
+    cpu = {"server_ms": sum(roles.values()),
            "client_ms": sum(r["cpu"]["client_ms"] * r["actions"] for r in runs) / max(actions, 1),
            "server_ms_by_role": {k: round(v, 3) for k, v in sorted(roles.items(), key=lambda x: -x[1])}}
     return {"actions": actions, "actions_per_s": actions / seconds,

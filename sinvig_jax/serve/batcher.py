@@ -416,11 +416,8 @@ class Batcher:
             if not self._stopping.is_set():
                 log.exception("a worker process failed to start")
                 self.error = e
-            for p in self._procs:
-                p.close(1.0)
-            return
-        if self._stopping.is_set():  # stop() came during the warm-up: close any it did not see
-            for p in self._procs:
+        if self.error is not None or self._stopping.is_set():  # failed, or stop() came during the warm-up:
+            for p in self._procs:  # close them all (stop() may not have seen the last one spawned)
                 p.close(1.0)
             return
         self.warmup_result, costs = results[0]
@@ -522,8 +519,7 @@ class Batcher:
             batches = (1,) if self.warmup == "single" else self.warmup_batches()
             timings: dict[tuple[str, int, int], float] = {}
             self.warmup_result = self.agent.warm_up(batch_sizes=batches, progress=log.info,
-                                                    timings=timings if self.split and self.max_batch > 1
-                                                    and not self.costs else None)
+                                                    timings=timings if self.split and self.max_batch > 1 else None)
             log.info("warm-up: %d programs in %.1f s", self.warmup_result["programs"], self.warmup_result["seconds"])
             if timings and not self.costs:
                 self._set_costs(timings)

@@ -169,6 +169,10 @@ def _main(a: argparse.Namespace) -> int:
     from sinvig_jax.serve.batcher import Batcher
 
     check_sources(a)
+    if a.workers < 1:
+        raise cli.UserError(f"--workers must be >= 1, got {a.workers}")
+    if a.batch_timeout_s <= 0:
+        raise cli.UserError(f"--batch_timeout_s must be > 0, got {a.batch_timeout_s}")
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if a.host not in LOOPBACK and not a.api_key:
         log.warning("binding %s without an API key: anyone who reaches this address can use the agent", a.host)
@@ -179,11 +183,7 @@ def _main(a: argparse.Namespace) -> int:
     agent = load_agent(a)
     log.info("loaded %s in %.1f s (beam %d, stop threshold %g, at most %d questions)", agent.name,
              time.perf_counter() - t0, agent.beam_size, agent.stop_threshold, agent.max_turns)
-    if a.workers < 1:
-        raise cli.UserError(f"--workers must be >= 1, got {a.workers}")
     kind = a.worker_kind if a.worker_kind != "auto" else "process" if jax.default_backend() == "cpu" else "thread"
-    if a.batch_timeout_s <= 0:
-        raise cli.UserError(f"--batch_timeout_s must be > 0, got {a.batch_timeout_s}")
     processes = {"processes": a.workers, "agent_factory": functools.partial(load_agent, a),
                  "compile_cache": use_compile_cache(a.compile_cache),
                  "batch_timeout_s": a.batch_timeout_s} if kind == "process" else {}
